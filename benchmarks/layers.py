@@ -47,9 +47,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not 1 <= args.calls <= 100_000 or not 1 <= args.rounds <= 1000:
         parser.error("--calls must be 1..100000 and --rounds 1..1000")
 
+    from mmkuka._transport import Flags, Transport
+    from mmkuka.protocol._framing import LineBuffer
     from mmkuka.protocol.codec import default_codec
-    from mmkuka.protocol.framing import LineBuffer
-    from mmkuka.transport import Flags, Transport
 
     server_cpus, placement = run.place(args.placement)
     codec = default_codec()

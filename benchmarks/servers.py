@@ -13,7 +13,7 @@ that dies, even by SIGKILL, never leaves a server behind (and none lives longer 
 loop (epoll on Linux), no framing beyond counting LF bytes, and the same fixed answer
 ``802,8101\\r\\n`` to every request line. It is the server half of the physical floor.
 
-``emulator`` is the real command line (:func:`mmkuka.cli.main`), unchanged.
+``emulator`` is the real command line (:func:`mmkuka._cli.main`), unchanged.
 """
 
 from __future__ import annotations
@@ -107,7 +107,7 @@ def serve_minimal() -> int:
 
 def serve_emulator(args: list[str]) -> int:
     """Run ``mmkuka emulator --host 127.0.0.1 --port 0 ARGS`` until told to stop."""
-    from mmkuka.cli import main
+    from mmkuka._cli import main
 
     # The command stops cleanly on SIGTERM: turn a closed stdin into one.
     def stop() -> None:

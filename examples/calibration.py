@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 import mmkuka
-from mmkuka.calibration import CalibrationStep
+from mmkuka._calibration import CalibrationStep
 
 # `python examples/calibration.py` puts examples/ on sys.path by itself; this line is
 # for loading the file by its path instead (tests/test_calibration_emulator.py does).

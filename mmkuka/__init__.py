@@ -1,13 +1,14 @@
 """mmkuka: a Python stand-in for a KUKA robot talking to Mech-Mind's measurement system.
 
 The KRL-named routines (``MM_Init_Socket``, ``MSR_Start_Measure`` ...) are re-exported
-here from :mod:`mmkuka.krl`; :class:`Client` is the Pythonic API; the emulator lives
+here from :mod:`mmkuka._krl`; :class:`Client` is the Pythonic API; the emulator lives
 in :mod:`mmkuka.emulator`.
 """
 
 import logging
 
-from mmkuka.calibration import (
+from mmkuka import _deprecated
+from mmkuka._calibration import (
     CalibrationFailed,
     CalibrationLimitExceeded,
     CalibrationPoint,
@@ -23,9 +24,9 @@ from mmkuka.calibration import (
     TargetKind,
     Workspace,
 )
-from mmkuka.client import Client, EndMeasureResult, StartMeasureResult, StatusResult
-from mmkuka.config import EkiConfig, load_config
-from mmkuka.errors import (
+from mmkuka._client import Client, EndMeasureResult, StartMeasureResult, StatusResult
+from mmkuka._config import EkiConfig, load_config
+from mmkuka._errors import (
     CommunicationError,
     ConfigError,
     InvalidArgument,
@@ -36,7 +37,7 @@ from mmkuka.errors import (
     ProtocolError,
     ReplyTimeout,
 )
-from mmkuka.krl import (
+from mmkuka._krl import (
     MSR_SW_PROJ,
     EndMeasureOut,
     FailedCount,
@@ -51,14 +52,15 @@ from mmkuka.krl import (
     StartMeasureOut,
     current_session,
 )
+from mmkuka._status import Status, describe
+from mmkuka._transport import Flags
 from mmkuka.protocol import DEFAULT_PROFILE, WireProfile, load_profile
-from mmkuka.status import Status, describe
-from mmkuka.transport import Flags
 
 __version__ = "0.1.0"
 
 # A library never configures logging; without a handler, warnings would go to stderr.
 logging.getLogger("mmkuka").addHandler(logging.NullHandler())
+_deprecated.install()
 
 __all__ = [
     "DEFAULT_PROFILE",

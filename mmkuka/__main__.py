@@ -2,6 +2,6 @@
 
 import sys
 
-from mmkuka.cli import main
+from mmkuka._cli import main
 
 sys.exit(main())

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from mmkuka.errors import ConfigError
+from mmkuka._errors import ConfigError
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -20,9 +20,9 @@ import pytest
 from hypothesis import HealthCheck, settings
 from scripted_server import HOST, Action, ScriptedServer
 
-from mmkuka.client import Client
-from mmkuka.config import EkiConfig, bundled_config_path, load_config
-from mmkuka.krl import KrlSession
+from mmkuka._client import Client
+from mmkuka._config import EkiConfig, bundled_config_path, load_config
+from mmkuka._krl import KrlSession
 
 # A fixed example count so CI effort is known: every property runs this many examples.
 settings.register_profile(

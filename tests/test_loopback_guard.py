@@ -8,7 +8,7 @@ import pytest
 from conftest import NonLoopbackConnect
 
 import mmkuka
-import mmkuka.krl as krl
+import mmkuka._krl as krl
 
 
 def test_guard_refuses_the_bundled_address_before_any_packet() -> None:

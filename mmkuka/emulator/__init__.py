@@ -11,15 +11,15 @@ Start it from Python (tests, teaching)::
 
 or from a shell: ``mmkuka emulator --port 4000 --cell examples/cell.toml``.
 
-* :mod:`mmkuka.emulator.cell` — the cell file (projects, parts, features, items);
-* :mod:`mmkuka.emulator.state` — the state machine and its rules;
-* :mod:`mmkuka.emulator.faults` — fault injection;
-* :mod:`mmkuka.emulator.calibration` — the 701 point list;
-* :mod:`mmkuka.emulator.history` — the history file (``history_file=``, ``--history``);
-* :mod:`mmkuka.emulator.server` — the asyncio server.
+* :mod:`mmkuka.emulator._cell` — the cell file (projects, parts, features, items);
+* :mod:`mmkuka.emulator._state` — the state machine and its rules;
+* :mod:`mmkuka.emulator._faults` — fault injection;
+* :mod:`mmkuka.emulator._calibration` — the 701 point list;
+* :mod:`mmkuka.emulator._history` — the history file (``history_file=``, ``--history``);
+* :mod:`mmkuka.emulator._server` — the asyncio server.
 """
 
-from mmkuka.emulator.cell import (
+from mmkuka.emulator._cell import (
     Cell,
     Feature,
     Item,
@@ -29,9 +29,9 @@ from mmkuka.emulator.cell import (
     default_cell,
     load_cell,
 )
-from mmkuka.emulator.faults import FAULT_KINDS, Fault, FaultPlan, fault_from_mapping
-from mmkuka.emulator.server import Emulator, RecordedExchange
-from mmkuka.emulator.state import CellState, ItemResult, PartRecord, TaskView
+from mmkuka.emulator._faults import FAULT_KINDS, Fault, FaultPlan, fault_from_mapping
+from mmkuka.emulator._server import Emulator, RecordedExchange
+from mmkuka.emulator._state import CellState, ItemResult, PartRecord, TaskView
 
 __all__ = [
     "FAULT_KINDS",

@@ -3,9 +3,9 @@
 Nothing here touches a socket: bytes in, values out, bytes out (h11 is the model).
 """
 
+from mmkuka.protocol._fields import Field, FieldValue, format_float
+from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer, parse_eos
 from mmkuka.protocol.codec import Reply, Request, RequestError, WireCodec, default_codec
-from mmkuka.protocol.fields import Field, FieldValue, format_float
-from mmkuka.protocol.framing import DEFAULT_EOS, LineBuffer, parse_eos
 from mmkuka.protocol.profile import (
     COMMANDS,
     DEFAULT_PROFILE,

@@ -4,8 +4,8 @@ A :class:`WireCodec` is built once per :class:`~mmkuka.protocol.profile.WireProf
 and serves both sides: the client encodes requests and decodes replies, the emulator
 decodes requests and encodes replies. Failures are split by blame, as in h11:
 
-* :class:`~mmkuka.errors.InvalidArgument` — our caller asked for something illegal;
-* :class:`~mmkuka.errors.ProtocolError` — the server's reply breaks the protocol;
+* :class:`~mmkuka._errors.InvalidArgument` — our caller asked for something illegal;
+* :class:`~mmkuka._errors.ProtocolError` — the server's reply breaks the protocol;
 * :class:`RequestError` — a client's request breaks it (the emulator answers it).
 """
 
@@ -16,10 +16,10 @@ from types import MappingProxyType
 
 import attrs
 
-from mmkuka.errors import InvalidArgument, LocalProtocolError, ProtocolError
-from mmkuka.protocol.fields import KRL_INT, Field, FieldError, FieldValue
+from mmkuka._errors import InvalidArgument, LocalProtocolError, ProtocolError
+from mmkuka._status import Status
+from mmkuka.protocol._fields import KRL_INT, Field, FieldError, FieldValue
 from mmkuka.protocol.profile import DEFAULT_PROFILE, CommandProfile, WireProfile
-from mmkuka.status import Status
 
 __all__ = ["Reply", "Request", "RequestError", "WireCodec", "default_codec"]
 

@@ -17,9 +17,9 @@ from typing import Any
 
 import attrs
 
+from mmkuka._errors import ConfigError
 from mmkuka._toml import read_toml
-from mmkuka.errors import ConfigError
-from mmkuka.protocol import fields as f
+from mmkuka.protocol import _fields as f
 
 MAX_PROFILE_BYTES = 1 << 20
 """A profile file larger than this is refused (a real one is a few KiB)."""

@@ -1,0 +1,688 @@
+"""Hand-eye calibration, robot side: poses, joints, the robot interface and the 701 loop.
+
+Mech-MSR's calibration tool hands out calibration points one by one over a single
+connection and the robot drives to each (protocol.md §5). This module holds:
+
+* :class:`Pose` and :class:`Joints`: immutable, validated KUKA values with wire
+  formatting (6 decimals, never ``-0.000000``);
+* :class:`RobotMotion`: the :class:`typing.Protocol` a user implements to drive a real
+  robot (four methods), and :class:`SimulatedRobot`, which moves instantly;
+* :func:`run_calibration`: the point loop on one :class:`~mmkuka._transport.Channel`,
+  used by :meth:`mmkuka.Client.calibrate` and ``MM_Calib``.
+
+The loop is bounded: at most ``max_points`` points (default :data:`DEFAULT_MAX_POINTS`)
+are driven to, and every reply has its own ``timeout``. A server that keeps handing out
+points past the limit ends the loop with :class:`CalibrationLimitExceeded`, a
+:class:`~mmkuka._errors.ProtocolError` (so ``MM_Calib`` answers -99).
+
+Implementing a real robot takes a dozen lines::
+
+    class MyRobot:
+        def current_pose(self) -> Pose:
+            return Pose(*controller.read_flange())         # X, Y, Z, A, B, C
+        def current_joints(self) -> Joints:
+            return Joints(*controller.read_axes())         # A1..A6
+        def current_e1(self) -> float:
+            return 0.0                                     # no 7th axis
+        def move(self, target, kind, point) -> bool:
+            # target is a Pose (Pos_Jps 1) or Joints (Pos_Jps 2); kind LIN or PTP.
+            # Return False (or raise MoveError) if the target cannot be reached.
+            linear = kind is MoveKind.LIN
+            if isinstance(target, Pose):
+                return controller.move_cartesian(*target, linear=linear)
+            return controller.move_axes(*target, linear=linear)
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import time
+from collections.abc import Callable, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar, runtime_checkable
+
+import attrs
+
+from mmkuka._errors import ConfigError, InvalidArgument, MmkukaError, MsrError, ProtocolError
+from mmkuka._status import Status, describe
+from mmkuka.protocol._fields import FieldValue, format_float
+
+if TYPE_CHECKING:
+    from mmkuka._transport import Channel
+    from mmkuka.protocol.codec import WireCodec
+
+__all__ = [
+    "DEFAULT_MAX_POINTS",
+    "JOINT_FIELDS",
+    "NEUTRAL_JOINTS",
+    "NEUTRAL_POSE",
+    "POSE_FIELDS",
+    "CalibrationFailed",
+    "CalibrationLimitExceeded",
+    "CalibrationPoint",
+    "CalibrationResult",
+    "CalibrationStep",
+    "Joints",
+    "Move",
+    "MoveError",
+    "MoveKind",
+    "Pose",
+    "RobotMotion",
+    "SimulatedRobot",
+    "TargetKind",
+    "Workspace",
+    "check_calibration_args",
+    "check_calibration_profile",
+    "robot_position",
+    "run_calibration",
+]
+
+log = logging.getLogger("mmkuka.calibration")
+
+POSE_FIELDS: tuple[str, ...] = ("X", "Y", "Z", "A", "B", "C")
+"""The flange pose fields in wire order: X, Y, Z in mm; A, B, C KUKA Euler angles in °."""
+
+JOINT_FIELDS: tuple[str, ...] = tuple(f"A{i}" for i in range(1, 7))
+"""The six joint angles in wire order, degrees."""
+
+DEFAULT_MAX_POINTS = 1000
+"""Most calibration points one run drives to (real calibrations use 10..100)."""
+
+MAX_WAIT_TIME_S = 3600.0
+"""Longest accepted ``Wait_time``, seconds: keeps the whole loop bounded."""
+
+_ROUTINE = "MM_Calib"
+_FINISHED = int(Status.CALIB_POSE_DELIVERED)  # 7101
+
+
+# -- values -------------------------------------------------------------------------
+
+
+def _real(value: Any) -> Any:
+    # Ints become floats so that Pose(1, ...) and Pose(1.0, ...) are the same value, and
+    # -0.0 becomes 0.0; anything else is left for the validator to refuse clearly.
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value) + 0.0
+    return value
+
+
+def _finite(instance: object, attribute: attrs.Attribute[float], value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, float) or not math.isfinite(value):
+        raise InvalidArgument(
+            f"{type(instance).__name__}.{attribute.name}", value, "must be a finite number"
+        )
+
+
+def _coordinate() -> Any:
+    return attrs.field(converter=_real, validator=_finite)
+
+
+_V = TypeVar("_V", bound="_Values")
+
+
+class _Values:
+    """Shared behaviour of :class:`Pose` and :class:`Joints` (fields in wire order)."""
+
+    FIELDS: tuple[str, ...] = ()
+
+    @classmethod
+    def from_mapping(cls: type[_V], values: Mapping[str, FieldValue]) -> _V:
+        """Build from a mapping holding every field by name (e.g. decoded 701 outputs)."""
+        return cls(*(values[n] for n in cls.FIELDS))
+
+    def as_tuple(self) -> tuple[float, ...]:
+        """The values in wire order."""
+        return tuple(getattr(self, n) for n in self.FIELDS)
+
+    def as_dict(self) -> dict[str, float]:
+        """The values by wire field name (the shape the codec takes)."""
+        return {n: getattr(self, n) for n in self.FIELDS}
+
+    def wire(self) -> str:
+        """The values as they go on the wire: ``"800.000000,0.000000,..."``."""
+        return ",".join(format_float(v) for v in self.as_tuple())
+
+    def __iter__(self) -> Iterator[float]:
+        return iter(self.as_tuple())
+
+    def __str__(self) -> str:
+        # KRL's look: {X 800.000, Y 0.000, ...}
+        inner = ", ".join(
+            f"{n} {format_float(v, 3)}" for n, v in zip(self.FIELDS, self, strict=True)
+        )
+        return "{" + inner + "}"
+
+
+@attrs.frozen(str=False)
+class Pose(_Values):
+    """A KUKA flange pose: X, Y, Z in mm; A, B, C Euler angles (Z, Y', X'') in degrees.
+
+    Every value must be a finite number (ints are stored as floats). ``str(pose)``
+    is KRL-like, :meth:`wire` is the wire text (6 decimals, never ``-0.000000``).
+
+    Raises:
+        InvalidArgument: a value is not a finite number.
+    """
+
+    FIELDS = POSE_FIELDS
+
+    X: float = _coordinate()
+    Y: float = _coordinate()
+    Z: float = _coordinate()
+    A: float = _coordinate()
+    B: float = _coordinate()
+    C: float = _coordinate()
+
+
+@attrs.frozen(str=False)
+class Joints(_Values):
+    """The six joint angles A1..A6 of a KUKA arm, in degrees.
+
+    Raises:
+        InvalidArgument: a value is not a finite number.
+    """
+
+    FIELDS = JOINT_FIELDS
+
+    A1: float = _coordinate()
+    A2: float = _coordinate()
+    A3: float = _coordinate()
+    A4: float = _coordinate()
+    A5: float = _coordinate()
+    A6: float = _coordinate()
+
+
+NEUTRAL_POSE = Pose(800.0, 0.0, 1000.0, 180.0, 0.0, 180.0)
+"""Where the default :class:`SimulatedRobot` starts: in front of the robot, tool down."""
+
+NEUTRAL_JOINTS = Joints(0.0, -90.0, 90.0, 0.0, 90.0, 0.0)
+"""The joints of the default :class:`SimulatedRobot` (a plausible, not exact, match)."""
+
+
+@attrs.frozen
+class CalibrationPoint:
+    """One point as the server hands it out: the flange pose and the matching joints."""
+
+    pose: Pose
+    joints: Joints
+
+
+class MoveKind(enum.IntEnum):
+    """How the robot moves to a target (``Move_Type``)."""
+
+    LIN = 1
+    """Linear (Cartesian straight line)."""
+    PTP = 2
+    """Point to point (joint interpolated)."""
+
+
+class TargetKind(enum.IntEnum):
+    """Which part of the server's point the robot drives to (``Pos_Jps``)."""
+
+    POSE = 1
+    """The returned flange pose (X..C)."""
+    JOINTS = 2
+    """The returned joint angles (A1..A6)."""
+
+
+# -- the robot interface ------------------------------------------------------------
+
+
+class MoveError(MmkukaError, RuntimeError):
+    """Raise from :meth:`RobotMotion.move` when the target cannot be reached.
+
+    The loop treats it like ``move`` returning False: the robot reports state 2
+    (failed to reach) and the calibration goes on with the next point.
+    """
+
+
+@runtime_checkable
+class RobotMotion(Protocol):
+    """What the calibration loop needs from a robot (real or simulated).
+
+    Every method is called from the thread running the calibration, one at a time.
+    """
+
+    def current_pose(self) -> Pose:
+        """The current flange pose (reported in every 701 request)."""
+        ...
+
+    def current_joints(self) -> Joints:
+        """The current joint angles A1..A6 (reported in every 701 request)."""
+        ...
+
+    def current_e1(self) -> float:
+        """The external axis E1 value; 0.0 without a 7th axis (used when Ext is None)."""
+        ...
+
+    def move(self, target: Pose | Joints, kind: MoveKind, point: CalibrationPoint) -> bool:
+        """Move to ``target`` with ``kind`` and wait until the robot stands still.
+
+        Args:
+            target: ``point.pose`` (Pos_Jps 1) or ``point.joints`` (Pos_Jps 2).
+            kind: :attr:`MoveKind.LIN` or :attr:`MoveKind.PTP` (Move_Type 1 or 2).
+            point: the server's whole point (pose and joints), for robots that use
+                both; most implementations ignore it.
+
+        Returns:
+            True if the target was reached, False if not (the loop reports state 2).
+
+        Raises:
+            MoveError: same as returning False. Any other exception aborts the
+                calibration (the connection is closed, the exception propagates).
+        """
+        ...
+
+
+@attrs.frozen
+class Workspace:
+    """An axis-aligned box the simulated flange must stay in (mm); bounds inclusive."""
+
+    x: tuple[float, float] = (-math.inf, math.inf)
+    y: tuple[float, float] = (-math.inf, math.inf)
+    z: tuple[float, float] = (-math.inf, math.inf)
+
+    def contains(self, pose: Pose) -> bool:
+        """True if ``pose``'s X, Y, Z lie inside the box."""
+        return all(
+            lo <= v <= hi for v, (lo, hi) in ((pose.X, self.x), (pose.Y, self.y), (pose.Z, self.z))
+        )
+
+
+@attrs.frozen
+class Move:
+    """One entry of :attr:`SimulatedRobot.trajectory`.
+
+    Attributes:
+        target: what the robot was told to go to (a Pose or Joints).
+        kind: LIN or PTP.
+        reached: whether it got there.
+        point: the server's whole point the move belonged to.
+    """
+
+    target: Pose | Joints
+    kind: MoveKind
+    reached: bool
+    point: CalibrationPoint
+
+
+class SimulatedRobot:
+    """A robot that moves instantly: a :class:`RobotMotion` for tests and demos.
+
+    On a successful move it adopts both the pose and the joints of the server's
+    point (it does no kinematics). A move whose destination pose lies outside
+    ``workspace`` fails and leaves the robot where it was.
+
+    Args:
+        pose: the start flange pose (default :data:`NEUTRAL_POSE`).
+        joints: the start joints (default :data:`NEUTRAL_JOINTS`).
+        e1: the external axis value it reports.
+        workspace: limits that make a move fail, or None for none.
+
+    Attributes:
+        pose, joints, e1: where the robot is now.
+        trajectory: every move, in order (:class:`Move`).
+    """
+
+    def __init__(
+        self,
+        pose: Pose = NEUTRAL_POSE,
+        joints: Joints = NEUTRAL_JOINTS,
+        e1: float = 0.0,
+        workspace: Workspace | None = None,
+    ) -> None:
+        if not isinstance(pose, Pose):
+            raise InvalidArgument("pose", pose, "must be a mmkuka.Pose")
+        if not isinstance(joints, Joints):
+            raise InvalidArgument("joints", joints, "must be a mmkuka.Joints")
+        _check_real("e1", e1)
+        self.pose = pose
+        self.joints = joints
+        self.e1 = float(e1)
+        self.workspace = workspace
+        self.trajectory: list[Move] = []
+
+    def __repr__(self) -> str:
+        return f"SimulatedRobot(pose={self.pose}, joints={self.joints}, e1={self.e1})"
+
+    def current_pose(self) -> Pose:
+        """The current flange pose."""
+        return self.pose
+
+    def current_joints(self) -> Joints:
+        """The current joint angles."""
+        return self.joints
+
+    def current_e1(self) -> float:
+        """The external axis value."""
+        return self.e1
+
+    def move(self, target: Pose | Joints, kind: MoveKind, point: CalibrationPoint) -> bool:
+        """Jump to ``point`` unless its pose lies outside the workspace."""
+        reached = self.workspace is None or self.workspace.contains(point.pose)
+        if reached:
+            self.pose, self.joints = point.pose, point.joints
+        self.trajectory.append(Move(target, MoveKind(kind), reached, point))
+        return reached
+
+
+# -- the loop -----------------------------------------------------------------------
+
+
+@attrs.frozen
+class CalibrationStep:
+    """Progress of one point, given to the ``progress`` callback after the move.
+
+    Attributes:
+        n: the point number, 1-based; the final move to the end pose has
+            ``n = points + 1`` and ``final = True``.
+        point: the server's point.
+        target: what the robot was told to go to (``point.pose`` or ``point.joints``).
+        kind: LIN or PTP.
+        reached: whether the robot got there.
+        final: True for the move to the safe end pose (done = 1).
+    """
+
+    n: int
+    point: CalibrationPoint
+    target: Pose | Joints
+    kind: MoveKind
+    reached: bool
+    final: bool = False
+
+
+@attrs.frozen
+class CalibrationResult:
+    """The outcome of a calibration run.
+
+    Attributes:
+        status: TOP_Status: 7101 when finished, else the server's status code.
+        steps: every move, in order (the last one is the end move when finished).
+    """
+
+    status: int
+    steps: tuple[CalibrationStep, ...]
+
+    @property
+    def ok(self) -> bool:
+        """True when the server finished the calibration (7101 with done 1)."""
+        return self.status == _FINISHED and self.finished
+
+    @property
+    def finished(self) -> bool:
+        """True when the server sent done 1 and the robot moved to the end pose."""
+        return bool(self.steps) and self.steps[-1].final
+
+    @property
+    def points(self) -> int:
+        """Calibration points handed out (the end pose not counted)."""
+        return sum(1 for s in self.steps if not s.final)
+
+    @property
+    def reached(self) -> int:
+        """Calibration points reached (state 1 sent, or to be sent)."""
+        return sum(1 for s in self.steps if not s.final and s.reached)
+
+    @property
+    def failed(self) -> int:
+        """Calibration points not reached (state 2)."""
+        return sum(1 for s in self.steps if not s.final and not s.reached)
+
+    @property
+    def end_reached(self) -> bool:
+        """True when the robot reached the end pose."""
+        return self.finished and self.steps[-1].reached
+
+
+class CalibrationLimitExceeded(ProtocolError):
+    """The server handed out more than ``max_points`` points without finishing.
+
+    A :class:`~mmkuka._errors.ProtocolError` (a remote fault), so ``MM_Calib``
+    returns -99 and :meth:`mmkuka.Client.calibrate` raises it.
+
+    Attributes:
+        max_points: the limit that was reached.
+        result: the steps done before stopping (status 7101, not finished).
+    """
+
+    def __init__(self, max_points: int, result: CalibrationResult) -> None:
+        self.max_points = max_points
+        self.result = result
+        super().__init__(
+            f"MM_Calib: the server handed out more than max_points={max_points} points "
+            "without finishing; stopped before moving to the next one"
+        )
+
+
+class CalibrationFailed(MsrError):
+    """The server ended the calibration with an error status (7001..7004, ...).
+
+    Raised by :meth:`mmkuka.Client.calibrate`; ``MM_Calib`` returns the status.
+
+    Attributes:
+        result: the steps done before the error, with ``status`` the server's code.
+    """
+
+    def __init__(self, result: CalibrationResult) -> None:
+        self.result = result
+        super().__init__(_ROUTINE, result.status)
+
+
+def _check_real(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InvalidArgument(name, value, "must be a finite number")
+    return float(value)
+
+
+def _check_choice(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value not in (1, 2):
+        raise InvalidArgument(name, value, "must be 1 or 2")
+    return value
+
+
+def check_calibration_args(
+    move_type: object,
+    pos_jps: object,
+    wait_time: object,
+    ext: object,
+    max_points: object = DEFAULT_MAX_POINTS,
+    *,
+    names: tuple[str, str, str, str] = ("Move_Type", "Pos_Jps", "Wait_time", "Ext"),
+) -> tuple[MoveKind, TargetKind, float, float | None, int]:
+    """Check the calibration arguments before anything is sent.
+
+    Args:
+        move_type: 1 = LIN, 2 = PTP.
+        pos_jps: 1 = drive to the returned flange pose, 2 = to the returned joints.
+        wait_time: seconds to settle after each move, 0 <= wait_time <= 3600.
+        ext: the E1 value reported, a finite number, or None (ask the robot).
+        max_points: most points to drive to, an integer >= 1.
+        names: the parameter names used in error messages.
+
+    Raises:
+        InvalidArgument: naming the parameter and its rule.
+    """
+    kind = MoveKind(_check_choice(names[0], move_type))
+    target = TargetKind(_check_choice(names[1], pos_jps))
+    if (
+        isinstance(wait_time, bool)
+        or not isinstance(wait_time, (int, float))
+        or not 0 <= wait_time <= MAX_WAIT_TIME_S
+    ):
+        raise InvalidArgument(
+            names[2], wait_time, f"must be seconds, a number with 0 <= value <= {MAX_WAIT_TIME_S:g}"
+        )
+    e1 = None if ext is None else _check_real(names[3], ext)
+    if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 1:
+        raise InvalidArgument("max_points", max_points, "must be an integer >= 1")
+    return kind, target, float(wait_time), e1, max_points
+
+
+def check_calibration_profile(codec: WireCodec, target: TargetKind) -> None:
+    """Refuse a profile whose 701 reply lacks ``Done`` or the chosen target's fields.
+
+    Such a profile would make the robot drive to zeros; callers check it before
+    connecting.
+
+    Args:
+        codec: the wire codec whose profile is checked.
+        target: which half of each point the robot drives to (Pos_Jps).
+
+    Raises:
+        ConfigError: naming the profile, the command and the missing fields.
+    """
+    reply = set(codec.profile[_ROUTINE].reply)
+    needed = ("Done", *(POSE_FIELDS if target is TargetKind.POSE else JOINT_FIELDS))
+    missing = [n for n in needed if n not in reply]
+    if missing:
+        raise ConfigError(
+            f"{codec.profile.source}: [commands.{_ROUTINE}] reply lacks {missing}, "
+            f"needed for Pos_Jps={int(target)}"
+        )
+
+
+def _report(progress: Callable[[CalibrationStep], None] | None, step: CalibrationStep) -> None:
+    if progress is None:
+        return
+    try:
+        progress(step)
+    except Exception:  # a broken display must not leave the robot mid-calibration
+        log.exception("calibration progress callback failed on point %d", step.n)
+
+
+def robot_position(robot: RobotMotion) -> tuple[Pose, Joints]:
+    """Read the robot's flange pose and joints, checking the robot returns the right types.
+
+    A user robot returning a tuple would otherwise fail deep in the codec.
+
+    Args:
+        robot: the robot to ask.
+
+    Returns:
+        ``(pose, joints)``.
+
+    Raises:
+        TypeError: ``current_pose()`` is not a :class:`Pose` or ``current_joints()``
+            not a :class:`Joints` (a fault of the robot class, not of the exchange).
+    """
+    pose, joints = robot.current_pose(), robot.current_joints()
+    if not isinstance(pose, Pose):
+        raise TypeError(f"robot.current_pose() returned {pose!r}; it must return a mmkuka.Pose")
+    if not isinstance(joints, Joints):
+        raise TypeError(
+            f"robot.current_joints() returned {joints!r}; it must return a mmkuka.Joints"
+        )
+    return pose, joints
+
+
+def _move(
+    robot: RobotMotion, target: Pose | Joints, kind: MoveKind, point: CalibrationPoint
+) -> bool:
+    try:
+        return bool(robot.move(target, kind, point))
+    except MoveError as exc:
+        log.warning("move to %s failed: %s", target, exc)
+        return False
+
+
+def run_calibration(
+    channel: Channel,
+    codec: WireCodec,
+    robot: RobotMotion,
+    *,
+    move_type: int,
+    pos_jps: int,
+    wait_time: float,
+    ext: float | None,
+    timeout: float,
+    max_points: int = DEFAULT_MAX_POINTS,
+    progress: Callable[[CalibrationStep], None] | None = None,
+    sleep: Callable[[float], None] | None = None,
+) -> CalibrationResult:
+    """Run the 701 point loop of protocol.md §5 on one open ``channel``.
+
+    Sends state 0 with the robot's pose, joints and E1; then for each reply: check
+    ``701`` and ``7101``, move to the returned pose (Pos_Jps 1) or joints (2) with LIN
+    (Move_Type 1) or PTP (2), stop after moving if done = 1, else wait ``wait_time``
+    and send state 1 (reached) or 2 (failed) with the robot's new pose.
+
+    Args:
+        channel: an open connection; the caller closes it.
+        codec: the wire codec (its profile decides the field order).
+        robot: the robot to drive.
+        move_type, pos_jps, wait_time: as for ``MM_Calib``.
+        ext: the value sent in the E1 field of every request; None sends
+            ``robot.current_e1()`` (read once, at the start: the loop never moves E1).
+        timeout: seconds for each reply (from its request's send).
+        max_points: most points driven to; one more raises.
+        progress: called after every move with a :class:`CalibrationStep`; an
+            exception in it is logged and ignored.
+        sleep: the wait used for ``wait_time`` (tests inject a fake).
+
+    Returns:
+        The result: status 7101 when finished, else the server's error status.
+
+    Raises:
+        InvalidArgument: an argument breaks its rule (nothing was sent).
+        ConfigError: the wire profile's 701 reply lacks a needed field.
+        CalibrationLimitExceeded: more than ``max_points`` points handed out.
+        CommunicationError: send/receive failed, or a reply missed its deadline.
+        ProtocolError: a reply breaks the protocol.
+    """
+    kind, target_kind, wait_s, e1, limit = check_calibration_args(
+        move_type, pos_jps, wait_time, ext, max_points
+    )
+    seconds = _check_real("timeout", timeout)
+    if seconds <= 0:
+        raise InvalidArgument("timeout", timeout, "must be a number of seconds > 0")
+    check_calibration_profile(codec, target_kind)
+    do_sleep = sleep if sleep is not None else time.sleep
+    e1_value = e1 if e1 is not None else _check_real("robot.current_e1()", robot.current_e1())
+    steps: list[CalibrationStep] = []
+    state = 0
+    log.info(
+        "%s: start (Move_Type %s, Pos_Jps %s, Wait_time %g s, E1 %s) on %s",
+        _ROUTINE, kind.name, target_kind.name, wait_s, format_float(e1_value), channel.peer,
+    )  # fmt: skip
+    while True:
+        pose, joints = robot_position(robot)
+        args: dict[str, object] = {
+            "State": state,
+            **pose.as_dict(),
+            **joints.as_dict(),
+            "E1": e1_value,
+        }
+        request = codec.encode_request(_ROUTINE, args)
+        deadline = time.monotonic() + seconds
+        channel.send(request, deadline)
+        reply = codec.decode_reply(channel.receive(deadline), _ROUTINE)
+        if not reply.ok:
+            log.warning(
+                "%s: server answered %s (%s) after %d point(s)",
+                _ROUTINE, reply.status, describe(reply.status), len(steps),
+            )  # fmt: skip
+            return CalibrationResult(reply.status, tuple(steps))
+        point = CalibrationPoint(
+            Pose.from_mapping(reply.outputs), Joints.from_mapping(reply.outputs)
+        )
+        final = reply.outputs["Done"] == 1
+        n = len(steps) + 1
+        if not final and n > limit:
+            raise CalibrationLimitExceeded(limit, CalibrationResult(reply.status, tuple(steps)))
+        target = point.pose if target_kind is TargetKind.POSE else point.joints
+        reached = _move(robot, target, kind, point)
+        step = CalibrationStep(n, point, target, kind, reached, final)
+        steps.append(step)
+        if final:
+            log_level = logging.INFO if reached else logging.WARNING
+            log.log(log_level, "%s: finished after %d point(s); end pose %s %s",
+                    _ROUTINE, n - 1, target, "reached" if reached else "NOT reached")  # fmt: skip
+            _report(progress, step)
+            return CalibrationResult(reply.status, tuple(steps))
+        log.info("%s: point %d: %s %s %s", _ROUTINE, n, kind.name, target,
+                 "reached" if reached else "not reached")  # fmt: skip
+        _report(progress, step)
+        if wait_s > 0:
+            do_sleep(wait_s)  # let vibration settle before the camera captures
+        state = 1 if reached else 2

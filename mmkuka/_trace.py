@@ -1,0 +1,729 @@
+"""One JSON Lines trace format for client traces, proxy logs and emulator logs.
+
+Each line is one *record* (one request or reply line as framed on the wire, or a
+connection event) as a JSON object::
+
+    {"ts": "2026-12-12T07:30:00.123456+00:00", "source": "client", "conn": 3,
+     "peer": "127.0.0.1:4000", "dir": "request", "raw": "802,1,1\\r\\n",
+     "record": "802,1,1", "decoded": {...} | null, "error": null}
+
+* ``ts``: wall-clock time, ISO 8601 UTC, microseconds.
+* ``source``: ``client``, ``proxy`` or ``emulator``.
+* ``conn``: connection id, unique within the writing process.
+* ``peer``: the other end, ``host:port`` (for the proxy: the robot's address).
+* ``dir``: ``request`` (robot -> server), ``reply`` (server -> robot), or an event:
+  ``open``, ``eof`` (one side finished sending: a half-close), ``close``, ``error``.
+* ``raw``: the record's bytes exactly as seen, terminator included, decoded as
+  Latin-1 (so any byte survives the JSON round trip: ``raw.encode("latin-1")``).
+  Concatenating the ``raw`` of one connection and direction gives back the byte
+  stream (blank padding between records, such as the LF of a CR LF split across two
+  segments when CR alone is an end string, leads the next record's ``raw``).
+* ``record``: the record without terminator and padding (empty for events).
+* ``decoded``: what the wire profile makes of it, or null; ``error``: why it could
+  not be decoded (or what went wrong, for ``error`` events), or null. A record the
+  profile cannot decode is marked this way. ``decoded`` of a request is
+  ``{"routine", "code", "args"}`` (``args``: the fields on the wire, by name); of a
+  reply ``{"routine", "code", "status", "ok", "description", "outputs"}`` (``outputs``
+  empty on an error status). A reply is decoded as the answer to the oldest
+  unanswered request on its connection (it must echo that command), or by its own
+  code when there is none.
+* ``note`` (optional, events only): human-readable detail, e.g. who closed.
+* ``partial`` (optional, ``true`` only): the record never got its end string (the
+  connection closed mid-record, or more than BUFFSIZE bytes came without one); ``raw``
+  holds the bytes seen and ``error`` says why.
+
+Writers flush after every line, so a crash or ``kill -9`` leaves at most the line
+being written incomplete. :class:`WireTracer` turns raw chunks into records (framing
+each connection and direction with its own :class:`~mmkuka.protocol._framing.LineBuffer`
+and decoding with the profile); :class:`ClientTracer` is the
+:data:`~mmkuka._transport.WireObserver` form used by ``Client(trace=...)``.
+"""
+
+from __future__ import annotations
+
+import collections
+import datetime as _dt
+import json
+import logging
+import os
+import threading
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import IO, Any
+
+from mmkuka._errors import MmkukaError, ProtocolError
+from mmkuka._status import describe
+from mmkuka._transport import WireObserver
+from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer
+from mmkuka.protocol.codec import RequestError, WireCodec
+from mmkuka.protocol.profile import WireProfile, load_profile
+
+__all__ = [
+    "EVENTS",
+    "MAX_TRACE_LINE",
+    "RECORD_DIRECTIONS",
+    "ClientTracer",
+    "TraceFormatError",
+    "TraceWriter",
+    "WireTracer",
+    "client_tracer",
+    "decode_record",
+    "format_record",
+    "gist",
+    "iter_trace",
+    "make_record",
+    "now",
+    "read_trace",
+    "show_bytes",
+    "tee_observer",
+]
+
+log = logging.getLogger("mmkuka.trace")
+
+RECORD_DIRECTIONS: tuple[str, ...] = ("request", "reply")
+"""``dir`` values of records that carry a wire line."""
+EVENTS: tuple[str, ...] = ("open", "eof", "close", "error")
+"""``dir`` values of connection events."""
+
+RecordSink = Callable[[dict[str, Any]], None]
+
+_PADDING = b" \t\r\n\x00"
+_MAX_ASKED = 1024
+
+
+class TraceFormatError(MmkukaError, ValueError):
+    """A trace file line is not a trace record (names the file and line)."""
+
+
+def now(seconds: float | None = None) -> str:
+    """A time in the trace format's ``ts`` form (ISO 8601 UTC, microseconds).
+
+    Args:
+        seconds: a :func:`time.time` value; default now.
+    """
+    if seconds is None:
+        return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="microseconds")
+    moment = _dt.datetime.fromtimestamp(seconds, _dt.timezone.utc)
+    return moment.isoformat(timespec="microseconds")
+
+
+def make_record(
+    *,
+    source: str,
+    conn: int,
+    peer: str,
+    direction: str,
+    raw: bytes = b"",
+    record: bytes | None = None,
+    decoded: Mapping[str, Any] | None = None,
+    error: str | None = None,
+    ts: str | None = None,
+    note: str | None = None,
+    partial: bool = False,
+) -> dict[str, Any]:
+    """Build one trace record (a dict ready for :meth:`TraceWriter.write`).
+
+    ``note`` and ``partial`` are added as keys only when given (they are optional in
+    the format).
+    """
+    out: dict[str, Any] = {
+        "ts": ts or now(),
+        "source": source,
+        "conn": conn,
+        "peer": peer,
+        "dir": direction,
+        "raw": raw.decode("latin-1"),
+        "record": (record if record is not None else raw.strip(_PADDING)).decode("latin-1"),
+        "decoded": dict(decoded) if decoded is not None else None,
+        "error": error,
+    }
+    if note is not None:
+        out["note"] = note
+    if partial:
+        out["partial"] = True
+    return out
+
+
+class TraceWriter:
+    """Appends trace records to a JSON Lines file; thread-safe, flushed per line.
+
+    Args:
+        path: the file (appended to; created if missing), or an open text stream.
+    """
+
+    def __init__(self, path: str | os.PathLike[str] | IO[str]) -> None:
+        self._owned = not hasattr(path, "write")
+        if self._owned:
+            self._stream: IO[str] = open(os.fspath(path), "a", encoding="utf-8")  # type: ignore[arg-type]  # noqa: SIM115
+        else:
+            self._stream = path  # type: ignore[assignment]
+        self.path = getattr(self._stream, "name", "<stream>")
+        self._lock = threading.Lock()
+
+    def write(self, record: Mapping[str, Any]) -> None:
+        """Write one record as one line and flush."""
+        line = json.dumps(record, separators=(",", ":"), ensure_ascii=True) + "\n"
+        with self._lock:
+            if self._stream.closed:
+                return
+            self._stream.write(line)
+            self._stream.flush()
+
+    def close(self) -> None:
+        """Close the file if this writer opened it; idempotent."""
+        with self._lock:
+            if self._owned and not self._stream.closed:
+                self._stream.close()
+
+    def __enter__(self) -> TraceWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_trace(path: str | os.PathLike[str]) -> Iterator[dict[str, Any]]:
+    """Yield the records of a trace file; a truncated last line is skipped.
+
+    The records of :func:`iter_trace`, without the line numbers (and checked the same
+    way).
+
+    Raises:
+        TraceFormatError: a line is not a trace record, or is over the length limit.
+        OSError: the file cannot be read.
+    """
+    for _, record in iter_trace(path):
+        yield record
+
+
+_NULL = type(None)
+# key -> (the Python types its JSON value may take, how a message names them)
+_FIELD_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
+    "ts": ((str,), "a string"),
+    "source": ((str,), "a string"),
+    "conn": ((int,), "an integer"),
+    "peer": ((str,), "a string"),
+    "dir": ((str,), "a string"),
+    "raw": ((str,), "a string"),
+    "record": ((str, _NULL), "a string or null"),
+    "decoded": ((dict, _NULL), "an object or null"),
+    "error": ((str, _NULL), "a string or null"),
+    "note": ((str, _NULL), "a string or null"),
+    "partial": ((bool,), "true or false"),
+}
+_LATIN1_FIELDS = ("raw", "record")
+_DIRECTIONS = frozenset(RECORD_DIRECTIONS + EVENTS)
+
+
+def _json_kind(value: object) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "an array"
+    return "an object"
+
+
+def _check_record(record: object) -> str | None:
+    """Why a parsed line is not a trace record, or ``None`` if it is one."""
+    if not isinstance(record, dict):
+        return f"not a trace record ({_json_kind(record)}, not an object)"
+    if "dir" not in record:
+        return "not a trace record (no 'dir' key)"
+    for key, (types, what) in _FIELD_TYPES.items():
+        if key not in record:
+            continue
+        value = record[key]
+        # JSON true/false load as bool, a subclass of int: not a connection id.
+        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+            return f"{key!r} must be {what}, not {_json_kind(value)}"
+    if record["dir"] not in _DIRECTIONS:
+        shown = record["dir"][:40]
+        return f"'dir' {shown!r} is none of {', '.join(sorted(_DIRECTIONS))}"
+    for key in _LATIN1_FIELDS:
+        value = record.get(key)
+        if isinstance(value, str) and not value.isascii() and max(map(ord, value)) > 0xFF:
+            return f"{key!r} holds a character over U+00FF (it is Latin-1 decoded bytes)"
+    return None
+
+
+MAX_TRACE_LINE = 1 << 20
+"""Longest trace line :func:`iter_trace` reads, in bytes (1 MiB).
+
+Far above what a writer produces: a record of 65534 bytes (the robot's largest
+BUFFSIZE) written with every byte escaped takes under 800 KiB. A longer line is
+refused as a format error after reading ``max_line + 1`` bytes of it, never more.
+"""
+
+
+def iter_trace(
+    path: str | os.PathLike[str], *, max_line: int = MAX_TRACE_LINE
+) -> Iterator[tuple[int, dict[str, Any]]]:
+    """Yield ``(line number, record)`` of a trace file, checking each line's shape.
+
+    Each line must be a JSON object with a ``dir`` key naming a record direction or an
+    event; every key of the format that is present must have its type (``conn`` an
+    integer; ``ts``, ``source``, ``peer``, ``raw`` strings; ``record``, ``error`` and
+    ``note`` strings or null; ``decoded`` an object or null; ``partial`` a boolean),
+    and ``raw``/``record`` only characters up to U+00FF. Unknown keys are allowed.
+    Bytes that are not UTF-8 are read as U+FFFD. Blank lines are skipped, and so is a
+    truncated last line (no newline: a crash mid-write), as in :func:`read_trace`.
+
+    Args:
+        path: the trace file.
+        max_line: longest line accepted, in bytes, its newline not counted (see
+            :data:`MAX_TRACE_LINE`).
+
+    Raises:
+        TraceFormatError: a line is not JSON, not a trace record, or longer than
+            ``max_line`` bytes; the message starts with ``FILE:LINE:``.
+        OSError: the file cannot be read.
+    """
+    if max_line < 1:
+        raise ValueError(f"max_line={max_line!r} must be >= 1")
+    name = os.fspath(path)
+    with open(name, "rb") as stream:
+        number = 0
+        while True:
+            data = stream.readline(max_line + 1)
+            if not data:
+                return
+            number += 1
+            if not data.endswith(b"\n"):
+                if len(data) > max_line:
+                    raise TraceFormatError(
+                        f"{name}:{number}: line longer than {max_line} bytes; not a trace record"
+                    )
+                return  # cut off by a crash mid-write
+            line = data.decode("utf-8", errors="replace")
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except RecursionError:
+                raise TraceFormatError(
+                    f"{name}:{number}: not a JSON trace record: nested too deeply"
+                ) from None
+            except ValueError as exc:  # JSONDecodeError, or an integer of 5000 digits
+                raise TraceFormatError(f"{name}:{number}: not a JSON trace record: {exc}") from None
+            problem = _check_record(record)
+            if problem is not None:
+                raise TraceFormatError(f"{name}:{number}: {problem}")
+            yield number, record
+
+
+# -- decoding -------------------------------------------------------------------------
+
+
+def decode_record(
+    codec: WireCodec, direction: str, record: bytes, routine: str | None = None
+) -> tuple[dict[str, Any] | None, str | None, str | None]:
+    """Decode one framed record with the profile, never raising.
+
+    Args:
+        codec: the codec of the profile to decode with.
+        direction: ``"request"`` or ``"reply"``.
+        record: the record, terminator and padding removed.
+        routine: for a reply, the routine of the request it answers (the reply must
+            then echo that command); ``None`` looks the routine up by the code.
+
+    Returns:
+        ``(decoded, error, routine)``: the ``decoded`` dict of the trace format or
+        ``None``; why it does not decode or ``None``; and for a request the routine
+        its code names even when the rest does not decode (to match the reply).
+    """
+    if direction == "request":
+        try:
+            request = codec.decode_request(record)
+        except RequestError as exc:
+            return None, exc.reason, exc.routine
+        names = codec.profile[request.routine].request
+        args = {name: request.args[name] for name in names}
+        decoded = {"routine": request.routine, "code": request.code, "args": args}
+        return decoded, None, request.routine
+    try:
+        reply = codec.decode_reply(record, routine)
+    except MmkukaError as exc:  # ProtocolError, or an unknown routine asked for
+        return None, str(exc), None
+    decoded = {
+        "routine": reply.routine,
+        "code": reply.code,
+        "status": reply.status,
+        "ok": reply.ok,
+        "description": describe(reply.status),
+        "outputs": dict(reply.outputs) if reply.ok else {},
+    }
+    return decoded, None, reply.routine
+
+
+# -- framing chunks into records -------------------------------------------------------
+
+
+class _RawFramer:
+    """A :class:`LineBuffer` plus a mirror of its bytes, so each record keeps its raw form.
+
+    The mirror holds exactly the bytes not yet attributed to a record: whatever the
+    LineBuffer consumed when it returned a record is that record's ``raw`` (including
+    blank padding it skipped before it).
+    """
+
+    def __init__(self, eos: Sequence[bytes], limit: int) -> None:
+        self.buffer = LineBuffer(eos, limit)
+        self.mirror = bytearray()
+        self.ended = False
+
+    def feed(self, data: bytes) -> tuple[list[tuple[bytes, bytes]], tuple[bytes, str] | None]:
+        """Add a chunk; return the complete ``(raw, record)`` pairs and an overflow error."""
+        out: list[tuple[bytes, bytes]] = []
+        self.mirror += data
+        try:
+            self.buffer.feed(data)
+            while (record := self.buffer.next_record()) is not None:
+                used = len(self.mirror) - self.buffer.pending
+                out.append((bytes(self.mirror[:used]), record))
+                del self.mirror[:used]
+        except ProtocolError as exc:
+            # Over BUFFSIZE: report what is held and start afresh (the bytes still flow).
+            raw = bytes(self.mirror)
+            self.mirror.clear()
+            self.buffer.clear()
+            return out, (raw, str(exc))
+        return out, None
+
+    def finish(self) -> bytes | None:
+        """End of stream: return an unterminated leftover (not just padding), if any."""
+        self.ended = True
+        rest, self.mirror = bytes(self.mirror), bytearray()
+        self.buffer.clear()
+        return rest if rest.strip(_PADDING) else None
+
+
+class _ConnState:
+    def __init__(self, peer: str) -> None:
+        self.peer = peer
+        self.framers: dict[str, _RawFramer] = {}
+        # Routines of the requests not answered yet, oldest first: a reply answers the
+        # oldest (requests may be pipelined, and the two directions are observed by
+        # different threads, so a reply can be observed after the next request).
+        self.asked: collections.deque[str | None] = collections.deque(maxlen=_MAX_ASKED)
+
+
+class WireTracer:
+    """Frames raw chunks per connection and direction into decoded trace records.
+
+    Sans-IO: the proxy, the client (through :class:`ClientTracer`) and the emulator
+    feed it bytes as seen on the wire; it never touches a socket. Thread-safe (one
+    lock; decoding one line is cheap next to a network round trip).
+
+    Args:
+        writer: where records go (a :class:`TraceWriter`), or ``None``.
+        source: the ``source`` of every record: ``client``, ``proxy`` or ``emulator``.
+        profile: the wire profile to decode with (path, object or ``None``: default).
+        eos: end-string alternatives used to frame both directions (default
+            CR LF | CR | LF, which frames what any profile sends).
+        limit: most bytes held without a record end before an ``error`` record.
+        on_record: also called with every record (e.g. the proxy's terminal output);
+            an exception there is logged, never raised to the caller.
+    """
+
+    def __init__(
+        self,
+        writer: TraceWriter | None,
+        *,
+        source: str,
+        profile: WireProfile | str | os.PathLike[str] | None = None,
+        eos: Sequence[bytes] = DEFAULT_EOS,
+        limit: int = 65534,
+        on_record: RecordSink | None = None,
+    ) -> None:
+        self.writer = writer
+        self.source = source
+        self.profile = load_profile(profile)
+        self.codec = WireCodec(self.profile)
+        self.eos = tuple(eos)
+        self.limit = limit
+        self.on_record = on_record
+        self._conns: dict[int, _ConnState] = {}
+        self._lock = threading.Lock()
+
+    def _emit(self, record: dict[str, Any]) -> None:
+        if self.writer is not None:
+            self.writer.write(record)
+        if self.on_record is not None:
+            try:
+                self.on_record(record)
+            except Exception:  # a display problem must not stop the trace
+                log.exception("trace record callback failed")
+
+    def _state(self, conn: int, peer: str) -> _ConnState:
+        state = self._conns.get(conn)
+        if state is None:
+            state = self._conns[conn] = _ConnState(peer)
+        return state
+
+    def event(
+        self, conn: int, peer: str, kind: str, *, note: str | None = None, error: str | None = None
+    ) -> dict[str, Any]:
+        """Record a connection event (``open``, ``eof``, ``close`` or ``error``)."""
+        record = make_record(
+            source=self.source, conn=conn, peer=peer, direction=kind, error=error, note=note
+        )
+        with self._lock:
+            self._emit(record)
+        return record
+
+    def open(self, conn: int, peer: str, *, note: str | None = None) -> dict[str, Any]:
+        """A connection opened: start its framing state and record ``open``."""
+        with self._lock:
+            self._conns[conn] = _ConnState(peer)
+        return self.event(conn, peer, "open", note=note)
+
+    def feed(
+        self, conn: int, peer: str, direction: str, data: bytes, *, ts: str | None = None
+    ) -> list[dict[str, Any]]:
+        """Add a chunk seen in ``direction`` (``request``/``reply``); ``b""`` is its EOF.
+
+        Args:
+            conn, peer: the connection.
+            direction: ``"request"`` or ``"reply"``.
+            data: the bytes as received.
+            ts: when they were received (default: now), so that a relay can stamp
+                the time it read them even though it logs after forwarding.
+
+        Returns:
+            The records completed by this chunk (already written).
+        """
+        if direction not in RECORD_DIRECTIONS:
+            raise ValueError(f"direction {direction!r} must be one of {RECORD_DIRECTIONS}")
+        with self._lock:
+            state = self._state(conn, peer)
+            framer = state.framers.get(direction)
+            if framer is None:
+                framer = state.framers[direction] = _RawFramer(self.eos, self.limit)
+            if not data:
+                return self._finish(conn, state, direction, framer, "connection closed")
+            if framer.ended:
+                return []  # data after EOF cannot happen on TCP; ignore rather than crash
+            pairs, overflow = framer.feed(data)
+            out = [self._line(conn, state, direction, raw, rec, ts) for raw, rec in pairs]
+            if overflow is not None:
+                raw, reason = overflow
+                out.append(self._bad(conn, state, direction, raw, reason, ts))
+            return out
+
+    def close(self, conn: int, peer: str, *, note: str | None = None) -> list[dict[str, Any]]:
+        """The connection closed: report unterminated leftovers, then record ``close``."""
+        out: list[dict[str, Any]] = []
+        with self._lock:
+            state = self._conns.pop(conn, None)
+            if state is not None:
+                for direction, framer in state.framers.items():
+                    if not framer.ended:
+                        out += self._finish(conn, state, direction, framer, "connection closed")
+        out.append(self.event(conn, peer, "close", note=note))
+        return out
+
+    def _finish(
+        self, conn: int, state: _ConnState, direction: str, framer: _RawFramer, why: str
+    ) -> list[dict[str, Any]]:
+        rest = framer.finish()
+        if rest is None:
+            return []
+        reason = f"{why} in the middle of a record ({len(rest)} byte(s) without a record end)"
+        return [self._bad(conn, state, direction, rest, reason)]
+
+    def _bad(
+        self,
+        conn: int,
+        state: _ConnState,
+        direction: str,
+        raw: bytes,
+        reason: str,
+        ts: str | None = None,
+    ) -> dict[str, Any]:
+        record = make_record(
+            source=self.source, conn=conn, peer=state.peer, direction=direction,
+            raw=raw, error=reason, partial=True, ts=ts,
+        )  # fmt: skip
+        self._emit(record)
+        return record
+
+    def _line(
+        self,
+        conn: int,
+        state: _ConnState,
+        direction: str,
+        raw: bytes,
+        line: bytes,
+        ts: str | None,
+    ) -> dict[str, Any]:
+        if direction == "request":
+            decoded, error, routine = decode_record(self.codec, direction, line)
+            state.asked.append(routine)
+        else:
+            asked = state.asked.popleft() if state.asked else None
+            decoded, error, _ = decode_record(self.codec, direction, line, asked)
+        record = make_record(
+            source=self.source, conn=conn, peer=state.peer, direction=direction,
+            raw=raw, record=line, decoded=decoded, error=error, ts=ts,
+        )  # fmt: skip
+        self._emit(record)
+        return record
+
+
+class ClientTracer(WireTracer):
+    """A :data:`~mmkuka._transport.WireObserver` writing the client's side of the wire.
+
+    ``tx`` chunks are framed as requests, ``rx`` chunks as replies (``rx`` with no
+    bytes is the server's EOF); ``open``/``close`` become events. Use it as
+    ``Client(observer=ClientTracer(writer))`` or, simpler, ``Client(trace=path)``.
+    """
+
+    def __init__(
+        self,
+        writer: TraceWriter | None,
+        *,
+        profile: WireProfile | str | os.PathLike[str] | None = None,
+        eos: Sequence[bytes] = DEFAULT_EOS,
+        limit: int = 65534,
+        on_record: RecordSink | None = None,
+        source: str = "client",
+    ) -> None:
+        super().__init__(
+            writer, source=source, profile=profile, eos=eos, limit=limit, on_record=on_record
+        )
+
+    owns_writer: bool = False
+    """True when :func:`client_tracer` opened the writer (then :meth:`finish` closes it)."""
+
+    def finish(self) -> None:
+        """Close the writer if this tracer opened it; idempotent."""
+        if self.owns_writer and self.writer is not None:
+            self.writer.close()
+
+    def __call__(self, event: str, conn_id: int, peer: str, data: bytes) -> None:
+        """Observe one wire event (the ``WireObserver`` signature)."""
+        if event == "open":
+            self.open(conn_id, peer)
+        elif event == "tx":
+            self.feed(conn_id, peer, "request", data)
+        elif event == "rx":
+            self.feed(conn_id, peer, "reply", data)
+        elif event == "close":
+            self.close(conn_id, peer)
+        # The transport emits no other event; an unknown one is ignored.
+
+
+def client_tracer(
+    trace: str | os.PathLike[str] | TraceWriter,
+    *,
+    profile: WireProfile | str | os.PathLike[str] | None = None,
+    eos: Sequence[bytes] = DEFAULT_EOS,
+    limit: int = 65534,
+) -> ClientTracer:
+    """The tracer behind ``Client(trace=...)``: opens a path, or uses a given writer.
+
+    A writer passed in stays its owner's to close; a path is opened (appended to)
+    here and closed by :meth:`ClientTracer.finish`.
+
+    Raises:
+        OSError: the trace file cannot be opened.
+    """
+    if isinstance(trace, TraceWriter):
+        return ClientTracer(trace, profile=profile, eos=eos, limit=limit)
+    tracer = ClientTracer(TraceWriter(trace), profile=profile, eos=eos, limit=limit)
+    tracer.owns_writer = True
+    return tracer
+
+
+def tee_observer(*observers: WireObserver | None) -> WireObserver:
+    """One wire observer calling each given one in turn (``None`` entries skipped).
+
+    Each call is guarded on its own, so a failing observer neither stops the others
+    nor reaches the exchange.
+    """
+    chosen = [o for o in observers if o is not None]
+
+    def observe(event: str, conn_id: int, peer: str, data: bytes) -> None:
+        for observer in chosen:
+            try:
+                observer(event, conn_id, peer, data)
+            except Exception:  # a broken observer must never break the exchange
+                log.exception("wire observer %r failed on %s", observer, event)
+
+    return observe
+
+
+# -- display ----------------------------------------------------------------------------
+
+_ARROWS = {"request": "robot>server", "reply": "server>robot"}
+
+
+def show_bytes(data: bytes) -> str:
+    """Printable form of wire bytes: CR, LF, tab, NUL and non-ASCII escaped."""
+    out = []
+    for byte in data:
+        if byte == 13:
+            out.append("\\r")
+        elif byte == 10:
+            out.append("\\n")
+        elif byte == 9:
+            out.append("\\t")
+        elif byte == 92:
+            out.append("\\\\")
+        elif 32 <= byte < 127:
+            out.append(chr(byte))
+        else:
+            out.append(f"\\x{byte:02x}")
+    return "".join(out)
+
+
+def _clock(ts: object) -> str:
+    try:
+        moment = _dt.datetime.fromisoformat(str(ts)).astimezone()
+    except ValueError:
+        return str(ts)
+    return moment.strftime("%H:%M:%S.") + f"{moment.microsecond // 1000:03d}"
+
+
+def _values(values: Mapping[str, Any]) -> str:
+    return " ".join(f"{name}={value}" for name, value in values.items())
+
+
+def gist(decoded: Mapping[str, Any]) -> str:
+    """A one-line reading of a ``decoded`` dict of the trace format."""
+    routine = decoded.get("routine", "?")
+    if "status" in decoded:
+        verdict = "OK" if decoded.get("ok") else "ERROR"
+        text = f"{routine} status {decoded['status']} {verdict} ({decoded.get('description')})"
+        outputs = decoded.get("outputs") or {}
+        return f"{text} {_values(outputs)}" if outputs else text
+    args = decoded.get("args") or {}
+    return f"{routine} {_values(args)}" if args else str(routine)
+
+
+def format_record(record: Mapping[str, Any]) -> str:
+    """One readable terminal line for a trace record.
+
+    Example: ``12:00:00.123 #3 robot>server 802,1,1\\r\\n  MSR_Measure_Feature RobotID=1
+    Index_Num=1``; a record that does not decode ends in ``[UNDECODED: reason]``.
+    """
+    head = f"{_clock(record.get('ts'))} #{record.get('conn')}"
+    direction = str(record.get("dir"))
+    if direction not in RECORD_DIRECTIONS:
+        parts = [head, direction, str(record.get("peer", ""))]
+        if record.get("note"):
+            parts.append(f"({record['note']})")
+        if record.get("error"):
+            parts.append(f"[ERROR: {record['error']}]")
+        return " ".join(parts)
+    raw = str(record.get("raw", "")).encode("latin-1", errors="replace")
+    line = f"{head} {_ARROWS[direction]} {show_bytes(raw)}"
+    decoded = record.get("decoded")
+    if record.get("error") or not isinstance(decoded, Mapping):
+        return f"{line}  [UNDECODED: {record.get('error') or 'not decoded'}]"
+    return f"{line}  {gist(decoded)}"

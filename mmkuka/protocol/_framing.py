@@ -1,0 +1,216 @@
+"""Framing: turn a received byte stream into records, split by EOS alternatives.
+
+EthernetKRL's ``EOS="13,10|13|10"`` lists alternative end strings. :class:`LineBuffer`
+keeps unconsumed bytes between feeds, remembers how far it has searched (so feeding
+one byte at a time stays linear) and refuses to hold more than ``limit`` bytes without
+a record end, as the robot's BUFFSIZE does.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator, Sequence
+
+from mmkuka._errors import ProtocolError
+
+__all__ = ["DEFAULT_EOS", "EOS_MAX_ALTERNATIVES", "EOS_MAX_CODES", "LineBuffer", "parse_eos"]
+
+DEFAULT_EOS: tuple[bytes, ...] = (b"\r\n", b"\r", b"\n")
+# EKI 3.x can pad records with NULs; surrounding whitespace is not part of a record.
+_PADDING = b" \t\r\n\x00"
+
+
+EOS_MAX_ALTERNATIVES = 32
+"""Most end strings one EOS attribute may list."""
+EOS_MAX_CODES = 32
+"""Most character codes (bytes) in one end string."""
+_EOS_CODE = re.compile(r"[0-9]{1,3}")  # [0-9] is ASCII only, unlike \d or str.isdigit
+_EOS_BLANKS = " \t\r\n"
+_EOS_SHOW = 40
+
+
+def _show_eos(text: str) -> str:
+    return repr(text if len(text) <= _EOS_SHOW else text[:_EOS_SHOW] + "...")
+
+
+def parse_eos(text: str) -> tuple[bytes, ...]:
+    """Parse an EthernetKRL EOS attribute (``"13,10|13|10"``) into byte strings.
+
+    ``|`` separates alternatives, ``,`` the decimal character codes of one; blanks
+    around either are ignored. The rules: ASCII decimal digits only (no sign, no
+    ``0x``, no other scripts' digits such as ``"١٣"``), each code 0..255, 1 to
+    :data:`EOS_MAX_CODES` codes per alternative, at most :data:`EOS_MAX_ALTERNATIVES`
+    alternatives. Alternatives are kept in the order given (duplicates too).
+
+    Raises:
+        ValueError: the text breaks a rule; the message quotes it (cut short) and
+            names the alternative and the code at fault.
+        TypeError: ``text`` is not a ``str``.
+    """
+    if not isinstance(text, str):
+        raise TypeError(f"EOS must be a str, not {type(text).__name__}")
+    shown = _show_eos(text)
+    if not text.strip(_EOS_BLANKS):
+        raise ValueError(f"EOS {shown} is empty; give decimal character codes, e.g. '13,10'")
+    alternatives = text.split("|")
+    if len(alternatives) > EOS_MAX_ALTERNATIVES:
+        raise ValueError(
+            f"EOS {shown} has {len(alternatives)} alternatives; at most {EOS_MAX_ALTERNATIVES}"
+        )
+    result: list[bytes] = []
+    for number, alternative in enumerate(alternatives, start=1):
+        if not alternative.strip(_EOS_BLANKS):
+            raise ValueError(f"EOS {shown}: alternative {number} is empty")
+        codes = alternative.split(",")
+        if len(codes) > EOS_MAX_CODES:
+            raise ValueError(
+                f"EOS {shown}: alternative {number} has {len(codes)} codes; at most {EOS_MAX_CODES}"
+            )
+        values: list[int] = []
+        for code in codes:
+            code = code.strip(_EOS_BLANKS)
+            if not _EOS_CODE.fullmatch(code) or int(code) > 255:
+                raise ValueError(
+                    f"EOS {shown}: {_show_eos(code)} in alternative {number} is not a "
+                    "decimal character code 0..255"
+                )
+            values.append(int(code))
+        result.append(bytes(values))
+    return tuple(result)
+
+
+_PREPARED: dict[tuple[bytes, ...], tuple[tuple[bytes, ...], int]] = {}
+
+
+def _prepared_eos(eos: Sequence[bytes]) -> tuple[tuple[bytes, ...], int]:
+    """The end strings longest first (at one position the longest wins) and the longest."""
+    key = eos if type(eos) is tuple else tuple(eos)
+    prepared = _PREPARED.get(key)
+    if prepared is None:
+        if not key or any(not e for e in key):
+            raise ValueError("eos needs at least one non-empty end string")
+        ordered = tuple(sorted(set(key), key=len, reverse=True))
+        prepared = (ordered, max(len(e) for e in ordered))
+        if len(_PREPARED) < 64:  # a handful of distinct EOS sets in any real program
+            _PREPARED[key] = prepared
+    return prepared
+
+
+class LineBuffer:
+    """Accumulates received bytes and yields complete, stripped records.
+
+    Empty records (only whitespace/NUL between two end strings, as when a CR LF
+    arrives split and CR alone is an alternative) are skipped, never yielded.
+
+    Args:
+        eos: the end-string alternatives; at one position the longest wins.
+        limit: most bytes held without a complete record; more raises
+            :class:`~mmkuka._errors.ProtocolError`.
+    """
+
+    __slots__ = ("_buf", "_eof", "_eos", "_limit", "_max_eos", "_scan")
+
+    def __init__(self, eos: Sequence[bytes] = DEFAULT_EOS, limit: int = 65534) -> None:
+        # One buffer per connection: the end strings are prepared once per distinct set.
+        self._eos, self._max_eos = _prepared_eos(eos)
+        if limit < 1:
+            raise ValueError(f"limit={limit!r} must be >= 1")
+        self._limit = limit
+        self._buf = bytearray()
+        self._scan = 0
+        self._eof = False
+
+    @property
+    def pending(self) -> int:
+        """Bytes held that are not yet part of a returned record."""
+        return len(self._buf)
+
+    def feed(self, data: bytes) -> None:
+        """Add received bytes.
+
+        Raises:
+            ProtocolError: more than ``limit`` bytes held without a record end.
+        """
+        if self._eof:
+            raise ProtocolError("data fed after end of stream")
+        self._buf += data
+        if len(self._buf) > self._limit and self._find() is None:
+            raise ProtocolError(
+                f"{len(self._buf)} bytes received without a record end "
+                f"(BUFFSIZE limit {self._limit})"
+            )
+
+    def feed_eof(self) -> None:
+        """Note that the peer closed its side.
+
+        Raises:
+            ProtocolError: the stream ended in the middle of a record.
+        """
+        self._eof = True
+        if self._find() is None and self._buf.strip(_PADDING):
+            raise ProtocolError(
+                f"connection closed in the middle of a record ({len(self._buf)} bytes unterminated)"
+            )
+
+    def next_record(self) -> bytes | None:
+        """Return the next complete record, or ``None`` when more data is needed."""
+        if not self._buf:  # the usual case before a reply arrives: nothing to scan
+            return None
+        while True:
+            found = self._find()
+            if found is None:
+                if len(self._buf) > self._limit:
+                    # A tail left after earlier records is held to the same limit.
+                    raise ProtocolError(
+                        f"{len(self._buf)} bytes received without a record end "
+                        f"(BUFFSIZE limit {self._limit})"
+                    )
+                return None
+            pos, size = found
+            if pos > self._limit:
+                raise ProtocolError(
+                    f"record of {pos} bytes exceeds the BUFFSIZE limit {self._limit}"
+                )
+            record = bytes(self._buf[:pos]).strip(_PADDING)
+            del self._buf[: pos + size]
+            self._scan = 0
+            if record:
+                return record
+
+    def has_record(self) -> bool:
+        """True if a complete, non-empty record is held (KUKA's receive flag)."""
+        buf, pos = self._buf, 0
+        while pos < len(buf):
+            found = self._find_from(pos)
+            if found is None:
+                return False
+            if bytes(buf[pos : found[0]]).strip(_PADDING):
+                return True
+            pos = found[0] + found[1]
+        return False
+
+    def clear(self) -> None:
+        """Drop everything held."""
+        self._buf.clear()
+        self._scan = 0
+
+    def records(self) -> Iterator[bytes]:
+        """Yield every complete record held now."""
+        while (record := self.next_record()) is not None:
+            yield record
+
+    def _find_from(self, start: int) -> tuple[int, int] | None:
+        best: tuple[int, int] | None = None
+        for end in self._eos:
+            pos = self._buf.find(end, start)
+            if pos != -1 and (best is None or pos < best[0]):
+                best = (pos, len(end))
+        return best
+
+    def _find(self) -> tuple[int, int] | None:
+        buf = self._buf
+        best = self._find_from(self._scan)
+        if best is None:
+            # An end string may be split across feeds: re-scan only its possible start.
+            self._scan = max(0, len(buf) - self._max_eos + 1)
+        return best
