@@ -9,14 +9,11 @@ import logging
 
 from mmkuka import _deprecated
 from mmkuka._calibration import (
-    CalibrationFailed,
-    CalibrationLimitExceeded,
     CalibrationPoint,
     CalibrationResult,
     CalibrationStep,
     Joints,
     Move,
-    MoveError,
     MoveKind,
     Pose,
     RobotMotion,
@@ -24,18 +21,26 @@ from mmkuka._calibration import (
     TargetKind,
     Workspace,
 )
-from mmkuka._client import Client, EndMeasureResult, StartMeasureResult, StatusResult
+from mmkuka._client import Client, EndMeasureResult, Exchange, StartMeasureResult
 from mmkuka._config import EkiConfig, load_config
 from mmkuka._errors import (
+    CalibrationFailed,
+    CalibrationLimitExceeded,
     CommunicationError,
     ConfigError,
+    ConnectError,
+    ConnectTimeout,
     InvalidArgument,
     LocalProtocolError,
     MmkukaError,
+    MoveError,
     MsrError,
     NotInitializedError,
     ProtocolError,
+    RemoteProtocolError,
     ReplyTimeout,
+    RequestError,
+    TraceFormatError,
 )
 from mmkuka._krl import (
     MSR_SW_PROJ,
@@ -53,10 +58,11 @@ from mmkuka._krl import (
     current_session,
 )
 from mmkuka._status import Status, describe
+from mmkuka._trace import TraceWriter, read_trace
 from mmkuka._transport import Flags
-from mmkuka.protocol import DEFAULT_PROFILE, WireProfile, load_profile
+from mmkuka.protocol import DEFAULT_PROFILE, Connection, Role, WireProfile, load_profile
 
-__version__ = "0.1.0"
+__version__ = "0.2.0.dev0"
 
 # A library never configures logging; without a handler, warnings would go to stderr.
 logging.getLogger("mmkuka").addHandler(logging.NullHandler())
@@ -73,9 +79,13 @@ __all__ = [
     "Client",
     "CommunicationError",
     "ConfigError",
+    "ConnectError",
+    "ConnectTimeout",
+    "Connection",
     "EkiConfig",
     "EndMeasureOut",
     "EndMeasureResult",
+    "Exchange",
     "FailedCount",
     "Flags",
     "InvalidArgument",
@@ -97,14 +107,18 @@ __all__ = [
     "NotInitializedError",
     "Pose",
     "ProtocolError",
+    "RemoteProtocolError",
     "ReplyTimeout",
+    "RequestError",
     "RobotMotion",
+    "Role",
     "SimulatedRobot",
     "StartMeasureOut",
     "StartMeasureResult",
     "Status",
-    "StatusResult",
     "TargetKind",
+    "TraceFormatError",
+    "TraceWriter",
     "WireProfile",
     "Workspace",
     "__version__",
@@ -112,4 +126,22 @@ __all__ = [
     "describe",
     "load_config",
     "load_profile",
+    "read_trace",
 ]
+
+
+def __getattr__(name: str) -> object:
+    """Names kept for one release after they were dropped (warn, then hand them out)."""
+    if name == "StatusResult":
+        import warnings
+
+        from mmkuka._client import StatusResult
+
+        warnings.warn(
+            "mmkuka.StatusResult is deprecated and will be removed in mmkuka 0.3: the "
+            "status-only Client methods return None since 0.2",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return StatusResult
+    raise AttributeError(f"module 'mmkuka' has no attribute {name!r}")

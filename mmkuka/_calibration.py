@@ -7,13 +7,20 @@ connection and the robot drives to each (protocol.md §5). This module holds:
   formatting (6 decimals, never ``-0.000000``);
 * :class:`RobotMotion`: the :class:`typing.Protocol` a user implements to drive a real
   robot (four methods), and :class:`SimulatedRobot`, which moves instantly;
-* :func:`run_calibration`: the point loop on one :class:`~mmkuka._transport.Channel`,
+* :func:`run_calibration`: the point loop on one open link (the client's connection),
   used by :meth:`mmkuka.Client.calibrate` and ``MM_Calib``.
 
 The loop is bounded: at most ``max_points`` points (default :data:`DEFAULT_MAX_POINTS`)
 are driven to, and every reply has its own ``timeout``. A server that keeps handing out
-points past the limit ends the loop with :class:`CalibrationLimitExceeded`, a
-:class:`~mmkuka._errors.ProtocolError` (so ``MM_Calib`` answers -99).
+points past the limit ends the loop with :class:`~mmkuka.CalibrationLimitExceeded`, a
+:class:`~mmkuka.RemoteProtocolError` (so ``MM_Calib`` answers -99).
+
+The 701 request carries 14 fields by default (state, X..C, A1..A6), the layout the
+sibling Mech-Vision interface documents and Mech-Mind's own robot code sends. ``Ext``
+(``MM_Calib``'s 4th argument) is the external-axis value the robot holds during its
+calibration moves: it is handed to the robot with every point
+(:attr:`CalibrationPoint.e1`) and recorded on every :class:`Move`; a profile whose
+``[commands.MM_Calib] request`` lists ``"E1"`` also sends it as a 15th field.
 
 Implementing a real robot takes a dozen lines::
 
@@ -25,7 +32,8 @@ Implementing a real robot takes a dozen lines::
         def current_e1(self) -> float:
             return 0.0                                     # no 7th axis
         def move(self, target, kind, point) -> bool:
-            # target is a Pose (Pos_Jps 1) or Joints (Pos_Jps 2); kind LIN or PTP.
+            # target is a Pose (Pos_Jps 1) or Joints (Pos_Jps 2); kind LIN or PTP;
+            # point.e1 is the external axis value to hold (MM_Calib's Ext).
             # Return False (or raise MoveError) if the target cannot be reached.
             linear = kind is MoveKind.LIN
             if isinstance(target, Pose):
@@ -44,12 +52,19 @@ from typing import TYPE_CHECKING, Any, Protocol, TypeVar, runtime_checkable
 
 import attrs
 
-from mmkuka._errors import ConfigError, InvalidArgument, MmkukaError, MsrError, ProtocolError
+from mmkuka._checks import MAX_SECONDS, check_choice, check_int, check_real, check_seconds
+from mmkuka._errors import (
+    CalibrationFailed,
+    CalibrationLimitExceeded,
+    ConfigError,
+    InvalidArgument,
+    MoveError,
+)
 from mmkuka._status import Status, describe
 from mmkuka.protocol._fields import FieldValue, format_float
 
 if TYPE_CHECKING:
-    from mmkuka._transport import Channel
+    from mmkuka._transport import Link
     from mmkuka.protocol.codec import WireCodec
 
 __all__ = [
@@ -89,7 +104,7 @@ JOINT_FIELDS: tuple[str, ...] = tuple(f"A{i}" for i in range(1, 7))
 DEFAULT_MAX_POINTS = 1000
 """Most calibration points one run drives to (real calibrations use 10..100)."""
 
-MAX_WAIT_TIME_S = 3600.0
+MAX_WAIT_TIME_S = MAX_SECONDS
 """Longest accepted ``Wait_time``, seconds: keeps the whole loop bounded."""
 
 _ROUTINE = "MM_Calib"
@@ -202,10 +217,18 @@ NEUTRAL_JOINTS = Joints(0.0, -90.0, 90.0, 0.0, 90.0, 0.0)
 
 @attrs.frozen
 class CalibrationPoint:
-    """One point as the server hands it out: the flange pose and the matching joints."""
+    """One point as the server hands it out, and the external axis to hold there.
+
+    Attributes:
+        pose: the flange pose.
+        joints: the matching joint angles.
+        e1: the external axis value (E1, mm) the robot holds during the move:
+            ``MM_Calib``'s ``Ext`` (0 without a 7th axis).
+    """
 
     pose: Pose
     joints: Joints
+    e1: float = 0.0
 
 
 class MoveKind(enum.IntEnum):
@@ -227,14 +250,6 @@ class TargetKind(enum.IntEnum):
 
 
 # -- the robot interface ------------------------------------------------------------
-
-
-class MoveError(MmkukaError, RuntimeError):
-    """Raise from :meth:`RobotMotion.move` when the target cannot be reached.
-
-    The loop treats it like ``move`` returning False: the robot reports state 2
-    (failed to reach) and the calibration goes on with the next point.
-    """
 
 
 @runtime_checkable
@@ -299,12 +314,14 @@ class Move:
         kind: LIN or PTP.
         reached: whether it got there.
         point: the server's whole point the move belonged to.
+        e1: the external axis value held during the move (``point.e1``).
     """
 
     target: Pose | Joints
     kind: MoveKind
     reached: bool
     point: CalibrationPoint
+    e1: float = 0.0
 
 
 class SimulatedRobot:
@@ -336,7 +353,7 @@ class SimulatedRobot:
             raise InvalidArgument("pose", pose, "must be a mmkuka.Pose")
         if not isinstance(joints, Joints):
             raise InvalidArgument("joints", joints, "must be a mmkuka.Joints")
-        _check_real("e1", e1)
+        check_real("e1", e1)
         self.pose = pose
         self.joints = joints
         self.e1 = float(e1)
@@ -363,7 +380,7 @@ class SimulatedRobot:
         reached = self.workspace is None or self.workspace.contains(point.pose)
         if reached:
             self.pose, self.joints = point.pose, point.joints
-        self.trajectory.append(Move(target, MoveKind(kind), reached, point))
+        self.trajectory.append(Move(target, MoveKind(kind), reached, point, point.e1))
         return reached
 
 
@@ -435,52 +452,6 @@ class CalibrationResult:
         return self.finished and self.steps[-1].reached
 
 
-class CalibrationLimitExceeded(ProtocolError):
-    """The server handed out more than ``max_points`` points without finishing.
-
-    A :class:`~mmkuka._errors.ProtocolError` (a remote fault), so ``MM_Calib``
-    returns -99 and :meth:`mmkuka.Client.calibrate` raises it.
-
-    Attributes:
-        max_points: the limit that was reached.
-        result: the steps done before stopping (status 7101, not finished).
-    """
-
-    def __init__(self, max_points: int, result: CalibrationResult) -> None:
-        self.max_points = max_points
-        self.result = result
-        super().__init__(
-            f"MM_Calib: the server handed out more than max_points={max_points} points "
-            "without finishing; stopped before moving to the next one"
-        )
-
-
-class CalibrationFailed(MsrError):
-    """The server ended the calibration with an error status (7001..7004, ...).
-
-    Raised by :meth:`mmkuka.Client.calibrate`; ``MM_Calib`` returns the status.
-
-    Attributes:
-        result: the steps done before the error, with ``status`` the server's code.
-    """
-
-    def __init__(self, result: CalibrationResult) -> None:
-        self.result = result
-        super().__init__(_ROUTINE, result.status)
-
-
-def _check_real(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InvalidArgument(name, value, "must be a finite number")
-    return float(value)
-
-
-def _check_choice(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value not in (1, 2):
-        raise InvalidArgument(name, value, "must be 1 or 2")
-    return value
-
-
 def check_calibration_args(
     move_type: object,
     pos_jps: object,
@@ -503,20 +474,12 @@ def check_calibration_args(
     Raises:
         InvalidArgument: naming the parameter and its rule.
     """
-    kind = MoveKind(_check_choice(names[0], move_type))
-    target = TargetKind(_check_choice(names[1], pos_jps))
-    if (
-        isinstance(wait_time, bool)
-        or not isinstance(wait_time, (int, float))
-        or not 0 <= wait_time <= MAX_WAIT_TIME_S
-    ):
-        raise InvalidArgument(
-            names[2], wait_time, f"must be seconds, a number with 0 <= value <= {MAX_WAIT_TIME_S:g}"
-        )
-    e1 = None if ext is None else _check_real(names[3], ext)
-    if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 1:
-        raise InvalidArgument("max_points", max_points, "must be an integer >= 1")
-    return kind, target, float(wait_time), e1, max_points
+    kind = MoveKind(check_choice(names[0], move_type))
+    target = TargetKind(check_choice(names[1], pos_jps))
+    wait_s = check_seconds(names[2], wait_time, allow_zero=True)
+    e1 = None if ext is None else check_real(names[3], ext)
+    limit = check_int("max_points", max_points, 1, 2**31 - 1, "must be an integer >= 1")
+    return kind, target, wait_s, e1, limit
 
 
 def check_calibration_profile(codec: WireCodec, target: TargetKind) -> None:
@@ -587,7 +550,7 @@ def _move(
 
 
 def run_calibration(
-    channel: Channel,
+    link: Link,
     codec: WireCodec,
     robot: RobotMotion,
     *,
@@ -608,12 +571,13 @@ def run_calibration(
     and send state 1 (reached) or 2 (failed) with the robot's new pose.
 
     Args:
-        channel: an open connection; the caller closes it.
+        link: an open link holding the client's lock; the caller closes it.
         codec: the wire codec (its profile decides the field order).
         robot: the robot to drive.
         move_type, pos_jps, wait_time: as for ``MM_Calib``.
-        ext: the value sent in the E1 field of every request; None sends
-            ``robot.current_e1()`` (read once, at the start: the loop never moves E1).
+        ext: the external axis value held during the moves (given to the robot on
+            every point, and sent as E1 when the profile's 701 request has it); None
+            takes ``robot.current_e1()`` (read once, at the start).
         timeout: seconds for each reply (from its request's send).
         max_points: most points driven to; one more raises.
         progress: called after every move with a :class:`CalibrationStep`; an
@@ -628,22 +592,20 @@ def run_calibration(
         ConfigError: the wire profile's 701 reply lacks a needed field.
         CalibrationLimitExceeded: more than ``max_points`` points handed out.
         CommunicationError: send/receive failed, or a reply missed its deadline.
-        ProtocolError: a reply breaks the protocol.
+        RemoteProtocolError: a reply breaks the protocol.
     """
     kind, target_kind, wait_s, e1, limit = check_calibration_args(
         move_type, pos_jps, wait_time, ext, max_points
     )
-    seconds = _check_real("timeout", timeout)
-    if seconds <= 0:
-        raise InvalidArgument("timeout", timeout, "must be a number of seconds > 0")
+    seconds = check_seconds("timeout", timeout)
     check_calibration_profile(codec, target_kind)
     do_sleep = sleep if sleep is not None else time.sleep
-    e1_value = e1 if e1 is not None else _check_real("robot.current_e1()", robot.current_e1())
+    e1_value = e1 if e1 is not None else check_real("robot.current_e1()", robot.current_e1())
     steps: list[CalibrationStep] = []
     state = 0
     log.info(
         "%s: start (Move_Type %s, Pos_Jps %s, Wait_time %g s, E1 %s) on %s",
-        _ROUTINE, kind.name, target_kind.name, wait_s, format_float(e1_value), channel.peer,
+        _ROUTINE, kind.name, target_kind.name, wait_s, format_float(e1_value), link.peer,
     )  # fmt: skip
     while True:
         pose, joints = robot_position(robot)
@@ -653,10 +615,7 @@ def run_calibration(
             **joints.as_dict(),
             "E1": e1_value,
         }
-        request = codec.encode_request(_ROUTINE, args)
-        deadline = time.monotonic() + seconds
-        channel.send(request, deadline)
-        reply = codec.decode_reply(channel.receive(deadline), _ROUTINE)
+        reply = link.exchange(codec.request(_ROUTINE, args), time.monotonic() + seconds)
         if not reply.ok:
             log.warning(
                 "%s: server answered %s (%s) after %d point(s)",
@@ -664,7 +623,7 @@ def run_calibration(
             )  # fmt: skip
             return CalibrationResult(reply.status, tuple(steps))
         point = CalibrationPoint(
-            Pose.from_mapping(reply.outputs), Joints.from_mapping(reply.outputs)
+            Pose.from_mapping(reply.outputs), Joints.from_mapping(reply.outputs), e1_value
         )
         final = reply.outputs["Done"] == 1
         n = len(steps) + 1

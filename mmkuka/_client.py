@@ -1,10 +1,11 @@
 """The Pythonic client: typed methods, typed results, exceptions.
 
-:class:`Client` raises :class:`~mmkuka._errors.MsrError` when the server answers with an
-error status, and a :class:`~mmkuka._errors.CommunicationError` subclass
-(:class:`~mmkuka._errors.ReplyTimeout`, :class:`~mmkuka._errors.ProtocolError`) when the
-exchange itself fails. The KRL-named functions in :mod:`mmkuka._krl` are built on it and
-turn those failures into status codes instead.
+:class:`Client` raises :class:`~mmkuka.MsrError` when the server answers with an error
+status, and a :class:`~mmkuka.CommunicationError` subclass (:class:`~mmkuka.ReplyTimeout`,
+:class:`~mmkuka.RemoteProtocolError`) when the exchange itself fails. The KRL-named
+routines are built on it and turn those failures into status codes instead. Every
+typed method goes through one call path (:meth:`Client.call`), its arguments named by
+the profile's command table.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ import attrs
 
 from mmkuka._calibration import (
     DEFAULT_MAX_POINTS,
-    CalibrationFailed,
     CalibrationResult,
     CalibrationStep,
     RobotMotion,
@@ -27,35 +27,39 @@ from mmkuka._calibration import (
     robot_position,
     run_calibration,
 )
+from mmkuka._checks import check_seconds
 from mmkuka._config import DEFAULT_CONFIG_NAME, EkiConfig, load_config
-from mmkuka._errors import InvalidArgument, MsrError, ProtocolError
-from mmkuka._trace import ClientTracer, TraceWriter, client_tracer, tee_observer
+from mmkuka._errors import CalibrationFailed, CommunicationError, InvalidArgument, MsrError
+from mmkuka._net import is_loopback
+from mmkuka._trace import ClientTracer, TraceWriter, client_tracer
 from mmkuka._transport import ConnectPolicy, Flags, Transport, WireObserver
 from mmkuka.protocol._fields import FieldValue
+from mmkuka.protocol._framing import PADDING
 from mmkuka.protocol.codec import Reply, WireCodec
-from mmkuka.protocol.profile import WireProfile, load_profile
+from mmkuka.protocol.profile import COMMANDS, WireProfile, load_profile
 
 __all__ = [
-    "MAX_SECONDS",
     "Client",
     "EndMeasureResult",
     "Exchange",
     "StartMeasureResult",
     "StatusResult",
-    "check_seconds",
 ]
 
 log = logging.getLogger("mmkuka.client")
 
-_CUSTOMS = tuple(f"Custom_int{i}" for i in range(1, 9))
+_KEY_ARGS = 3  # an MsrError names the first IN parameters: part ID, then name/SN/feature
 
 
 @attrs.frozen
 class StatusResult:
-    """Result of a command whose only output is its status.
+    """Deprecated (removed in 0.3): what the status-only methods returned before 0.2.
+
+    They now return None (the status of a success is always the command's success
+    code, and an error status raises :class:`~mmkuka.MsrError`).
 
     Attributes:
-        status: the command's success code (an error status raises instead).
+        status: the command's success code.
     """
 
     status: int
@@ -63,7 +67,7 @@ class StatusResult:
 
 @attrs.frozen
 class StartMeasureResult:
-    """Result of ``801``.
+    """Result of ``801`` (:meth:`Client.start_measure`).
 
     Attributes:
         continuous_mode: 1 = loop back to :meth:`Client.start_measure` after this
@@ -77,12 +81,12 @@ class StartMeasureResult:
 
 @attrs.frozen
 class EndMeasureResult:
-    """Result of ``803``.
+    """Result of ``803`` (:meth:`Client.end_measure`).
 
     Attributes:
         judge: 1 = OK, 0 = NG.
         failed_count: items beyond tolerance 1, 2 and 3.
-        status: the status code.
+        status: the success code, 8102.
     """
 
     judge: int
@@ -112,32 +116,6 @@ class Exchange:
     request: bytes
     reply: bytes | None
     elapsed_s: float
-
-
-MAX_SECONDS = 3600.0
-"""The longest deadline a call may be given (an hour: anything longer is a mistake)."""
-
-
-def check_seconds(name: str, value: object) -> float:
-    """Check a deadline in seconds: a number with 0 < value <= :data:`MAX_SECONDS`.
-
-    Args:
-        name: the parameter's name, for the message (``"Time_Out"``, ``"timeout"``).
-        value: what was given.
-
-    Returns:
-        The value as a float.
-
-    Raises:
-        InvalidArgument: not a number (booleans included) or out of range.
-    """
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, (int, float))
-        or not 0 < value <= MAX_SECONDS
-    ):
-        raise InvalidArgument(name, value, "must be a number of seconds, 0 < value <= 3600")
-    return float(value)
 
 
 class Client:
@@ -188,18 +166,20 @@ class Client:
         self.timeout = check_seconds(
             "timeout", config.receive_timeout_s if timeout is None else timeout
         )
+        if not is_loopback(config.ip):
+            # Off this machine: say where, once (the bundled XML names a cell address).
+            origin = "host=" if host is not None else config.source
+            log.info("connecting to %s:%d (from %s)", config.ip, config.port, origin)
         self.flags = flags if flags is not None else Flags()
         self.last_exchange: Exchange | None = None
         # Opened last, once everything else is valid, so a bad argument leaks no file.
         self.tracer: ClientTracer | None = None
         if trace is not None:
-            self.tracer = client_tracer(
-                trace, profile=self.profile, eos=config.eos, limit=config.buffsize_limit
-            )
-            observer = tee_observer(observer, self.tracer)
+            self.tracer = client_tracer(trace, profile=self.profile)
         self.transport = Transport(
             config.ip,
             config.port,
+            profile=self.codec,
             connect_timeout=config.connect_timeout_s,
             eos=config.eos,
             buffer_limit=config.buffsize_limit,
@@ -208,6 +188,7 @@ class Client:
             recv_flag=config.recv_flag,
             persistent=persistent,
             observer=observer,
+            listener=self.tracer,
             connect_policy=connect_policy,
         )
 
@@ -218,7 +199,12 @@ class Client:
     # -- generic ------------------------------------------------------------------
 
     def request(
-        self, routine: str, args: Mapping[str, object], *, timeout: float | None = None
+        self,
+        routine: str,
+        args: Mapping[str, object],
+        *,
+        timeout: float | None = None,
+        deadline: float | None = None,
     ) -> Reply:
         """Run one command and return its decoded reply, whatever its status.
 
@@ -226,36 +212,41 @@ class Client:
             routine: the KRL routine name, e.g. ``"MSR_Measure_Feature"``.
             args: its IN parameters by KRL name, e.g. ``{"RobotID": 1, "Index_Num": 2}``.
             timeout: seconds for this call in all; default the client's timeout.
+            deadline: an absolute :func:`time.monotonic` deadline instead (a caller
+                that fixed it earlier, such as a KRL routine).
 
         Returns:
-            The decoded :class:`~mmkuka.protocol.codec.Reply` (``.status``, ``.ok``,
+            The decoded :class:`~mmkuka.protocol.Reply` (``.status``, ``.ok``,
             ``.outputs``).
 
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
-            CommunicationError: connect/send/receive failed, or the deadline passed.
-            ProtocolError: the reply breaks the protocol.
+            CommunicationError: connect/send/receive failed, or the deadline passed;
+                the message names the routine and the deadline.
+            RemoteProtocolError: the reply breaks the protocol.
         """
         self.last_exchange = None  # never leave a stale pair behind a refused argument
-        data = self.codec.encode_request(routine, args)
-        seconds = self.timeout if timeout is None else check_seconds("timeout", timeout)
+        request = self.codec.request(routine, args)  # refuses bad arguments, unsent
         start = time.monotonic()
+        if deadline is None:
+            seconds = self.timeout if timeout is None else check_seconds("timeout", timeout)
+            deadline = start + seconds
         record: bytes | None = None
         try:
-            record = self.transport.exchange(data, start + seconds)
-            try:
-                return self.codec.decode_reply(record, routine)
-            except ProtocolError:
-                # A reply that breaks the protocol (a wrong echo may be a stale answer):
-                # a persistent connection can no longer be trusted; the next call
-                # starts on a fresh one, like after a transport failure.
-                self.transport.close()
-                raise
+            reply = self.transport.exchange(request, deadline)
+            record = reply.raw.strip(PADDING)
+            return reply
+        except CommunicationError as exc:
+            raw = getattr(exc, "raw", b"")
+            record = raw.strip(PADDING) if raw else None
+            # The transport knows the peer; the caller wants the routine and the deadline.
+            exc.args = (f"{routine}: {exc} (deadline {deadline - start:.3g} s)", *exc.args[1:])
+            raise
         finally:
-            self.last_exchange = Exchange(routine, data, record, time.monotonic() - start)
+            self.last_exchange = Exchange(routine, request.raw, record, time.monotonic() - start)
 
     def call(self, routine: str, args: Mapping[str, object]) -> Mapping[str, FieldValue]:
-        """Like :meth:`request`, but raise :class:`MsrError` on an error status.
+        """Like :meth:`request`, but raise :class:`~mmkuka.MsrError` on an error status.
 
         Args:
             routine: the KRL routine name.
@@ -265,34 +256,35 @@ class Client:
             The reply's outputs by name.
 
         Raises:
-            MsrError: the server answered an error status (``.status``).
+            MsrError: the server answered an error status (``.status``); the message
+                names the routine and its key arguments.
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed (see :meth:`request`).
         """
         reply = self.request(routine, args)
         if not reply.ok:
-            raise MsrError(routine, reply.status)
+            raise MsrError(routine, reply.status, dict(list(args.items())[:_KEY_ARGS]))
         return reply.outputs
+
+    def _call(self, routine: str, *values: object) -> Mapping[str, FieldValue]:
+        """:meth:`call` with the IN parameters in the routine's order (the command table)."""
+        return self.call(routine, COMMANDS[routine].bind(values))
 
     # -- the six measurement commands ---------------------------------------------
 
-    def switch_project(self, robot_id: int, job: int) -> StatusResult:
+    def switch_project(self, robot_id: int, job: int) -> None:
         """``800``: make project ``job`` the active Mech-Metrics project.
 
         Args:
             robot_id: the part ID, 1..99.
             job: the project (Job ID), >= 1.
 
-        Returns:
-            The result; its status is 8105.
-
         Raises:
             MsrError: an error status (8003: no such project).
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed.
         """
-        self.call("MSR_SW_PROJ", {"Robot_Id": robot_id, "Job": job})
-        return StatusResult(self.profile["MSR_SW_PROJ"].success)
+        self._call("MSR_SW_PROJ", robot_id, job)
 
     def start_measure(
         self,
@@ -312,46 +304,38 @@ class Client:
             customs: up to eight custom integers (missing ones are 0).
 
         Returns:
-            The continuous mode and the status (8100).
+            ``continuous_mode`` and ``status`` (8100).
 
         Raises:
             MsrError: an error status (8003, 8004, ...).
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed.
         """
-        if isinstance(customs, (str, bytes)) or not isinstance(customs, Sequence):
+        if (
+            isinstance(customs, (str, bytes))
+            or not isinstance(customs, Sequence)
+            or len(customs) > 8
+        ):
             raise InvalidArgument("customs", customs, "must be a sequence of at most 8 integers")
-        if len(customs) > 8:
-            raise InvalidArgument("customs", customs, "must be a sequence of at most 8 integers")
-        args: dict[str, object] = {
-            "RobotID": robot_id,
-            "Piece_Name": piece_name,
-            "Piece_SN": piece_sn,
-            "Qc_Mode": qc_mode,
-        }
-        args.update(zip(_CUSTOMS, (*customs, *(0,) * (8 - len(customs))), strict=True))
-        outputs = self.call("MSR_Start_Measure", args)
+        padded = (*customs, *(0,) * (8 - len(customs)))
+        outputs = self._call("MSR_Start_Measure", robot_id, piece_name, piece_sn, qc_mode, *padded)
         return StartMeasureResult(
             int(outputs["MSR_Continuous_Mode"]), self.profile["MSR_Start_Measure"].success
         )
 
-    def measure_feature(self, robot_id: int, index_num: int) -> StatusResult:
+    def measure_feature(self, robot_id: int, index_num: int) -> None:
         """``802``: measure feature ``index_num`` of the open task.
 
         Args:
             robot_id: the part ID, 1..99.
             index_num: the feature, 1..999.
 
-        Returns:
-            The result; its status is 8101.
-
         Raises:
             MsrError: an error status (8005 no open task, 8006, 8007 Mech-MSR).
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed.
         """
-        self.call("MSR_Measure_Feature", {"RobotID": robot_id, "Index_Num": index_num})
-        return StatusResult(self.profile["MSR_Measure_Feature"].success)
+        self._call("MSR_Measure_Feature", robot_id, index_num)
 
     def end_measure(self, robot_id: int) -> EndMeasureResult:
         """``803``: close the open task and return the judgement.
@@ -360,14 +344,14 @@ class Client:
             robot_id: the part ID, 1..99.
 
         Returns:
-            Judge, Failed_Count[1..3] and the status (8102).
+            ``judge``, ``failed_count`` (tolerances 1..3) and ``status`` (8102).
 
         Raises:
             MsrError: an error status (8005: no open task).
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed.
         """
-        outputs = self.call("MSR_End_Measure", {"Robot_ID": robot_id})
+        outputs = self._call("MSR_End_Measure", robot_id)
         counts = (
             int(outputs["Failed_Count1"]),
             int(outputs["Failed_Count2"]),
@@ -377,41 +361,33 @@ class Client:
             int(outputs["Judge"]), counts, self.profile["MSR_End_Measure"].success
         )
 
-    def set_piece_info(self, robot_id: int, piece_sn: str) -> StatusResult:
+    def set_piece_info(self, robot_id: int, piece_sn: str) -> None:
         """``804``: set the serial number of the open task (e.g. a scanned barcode).
 
         Args:
             robot_id: the part ID, 1..99.
             piece_sn: 1..30 ASCII letters or digits.
 
-        Returns:
-            The result; its status is 8103.
-
         Raises:
             MsrError: an error status (8005: no open task).
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed.
         """
-        self.call("MSR_Set_Piece_Info", {"Robot_Id": robot_id, "Piece_Sn": piece_sn})
-        return StatusResult(self.profile["MSR_Set_Piece_Info"].success)
+        self._call("MSR_Set_Piece_Info", robot_id, piece_sn)
 
-    def view_piece_data(self, robot_id: int, piece_sn: str) -> StatusResult:
+    def view_piece_data(self, robot_id: int, piece_sn: str) -> None:
         """``805``: show a finished part's data in Mech-Metrics' main view.
 
         Args:
             robot_id: the part ID, 1..99.
             piece_sn: the part's serial number, 1..30 ASCII letters or digits.
 
-        Returns:
-            The result; its status is 8104.
-
         Raises:
             MsrError: an error status (8004: no finished part with this SN).
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed.
         """
-        self.call("MSR_View_Piece_Data", {"Robot_Id": robot_id, "Piece_Sn": piece_sn})
-        return StatusResult(self.profile["MSR_View_Piece_Data"].success)
+        self._call("MSR_View_Piece_Data", robot_id, piece_sn)
 
     # -- calibration (701) ---------------------------------------------------------
 
@@ -427,12 +403,14 @@ class Client:
         max_points: int = DEFAULT_MAX_POINTS,
         timeout: float | None = None,
         sleep: Callable[[float], None] | None = None,
+        deadline: float | None = None,
     ) -> CalibrationResult:
         """``701``: run the hand-eye calibration point loop on one connection.
 
-        See :func:`mmkuka._calibration.run_calibration` for the loop. The connection is
-        this call's own (also in persistent mode) and is closed on every path; it does
-        not block other calls made on this client from other threads meanwhile.
+        The loop holds the client's one lock, like every other exchange: a call from
+        another thread waits for it (no longer than its own deadline). The connection
+        is the persistent one in persistent mode, else the loop's own, closed at the
+        end; after any failure it is closed.
 
         Args:
             move_type: 1 = LIN, 2 = PTP.
@@ -444,9 +422,11 @@ class Client:
                 :class:`~mmkuka._calibration.CalibrationStep`.
             max_points: most points to drive to; more raises
                 :class:`~mmkuka._calibration.CalibrationLimitExceeded`.
-            timeout: seconds for the connect and for each reply; default the
-                client's timeout.
+            timeout: seconds for each reply; default the client's timeout. Waiting
+                for the lock and connecting must finish within it too.
             sleep: the wait used for ``wait_time`` (tests inject a fake).
+            deadline: an absolute :func:`time.monotonic` deadline for waiting for the
+                lock and connecting, fixed earlier by the caller (``MM_Calib``).
 
         Returns:
             The finished result (status 7101).
@@ -454,8 +434,8 @@ class Client:
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CalibrationFailed: the server answered an error status (an
-                :class:`MsrError`; ``.result`` holds the steps done).
-            CalibrationLimitExceeded: the server never finished (a ProtocolError).
+                an :class:`~mmkuka.MsrError`; ``.result`` holds the steps done).
+            CalibrationLimitExceeded: the server never finished (a RemoteProtocolError).
             TypeError: the robot returns other types than Pose/Joints (checked
                 before connecting).
             CommunicationError: connect/send/receive failed or a reply was late.
@@ -464,12 +444,17 @@ class Client:
         check_calibration_profile(self.codec, target)  # before connecting
         robot_position(robot)  # a robot class returning the wrong types fails here, unsent
         seconds = self.timeout if timeout is None else check_seconds("timeout", timeout)
-        with self.transport.open_channel(time.monotonic() + seconds) as channel:
-            result = run_calibration(
-                channel, self.codec, robot, move_type=move_type, pos_jps=pos_jps,
-                wait_time=wait_time, ext=ext, timeout=seconds, max_points=max_points,
-                progress=progress, sleep=sleep,
-            )  # fmt: skip
+        start = time.monotonic()
+        try:
+            with self.transport.link(deadline or start + seconds) as link:
+                result = run_calibration(
+                    link, self.codec, robot, move_type=move_type, pos_jps=pos_jps,
+                    wait_time=wait_time, ext=ext, timeout=seconds, max_points=max_points,
+                    progress=progress, sleep=sleep,
+                )  # fmt: skip
+        except CommunicationError as exc:
+            exc.args = (f"MM_Calib: {exc} (each reply within {seconds:.3g} s)", *exc.args[1:])
+            raise
         if not result.ok:
             raise CalibrationFailed(result)
         return result

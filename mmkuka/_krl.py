@@ -15,37 +15,37 @@ the module-level functions. For several robots side by side, keep one session ea
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import NamedTuple, overload
+from typing import Concatenate, NamedTuple, ParamSpec, TypeVar, overload
 
 from mmkuka._calibration import (
     DEFAULT_MAX_POINTS,
-    CalibrationFailed,
     CalibrationResult,
     CalibrationStep,
     RobotMotion,
     SimulatedRobot,
     check_calibration_args,
 )
-from mmkuka._client import Client, check_seconds
+from mmkuka._checks import check_int, check_seconds
+from mmkuka._client import Client
 from mmkuka._config import load_config
 from mmkuka._errors import (
+    CalibrationFailed,
     CommunicationError,
     ConfigError,
-    InvalidArgument,
     MsrError,
     NotInitializedError,
-    ReplyTimeout,
 )
 from mmkuka._status import Status
 from mmkuka._trace import TraceWriter
 from mmkuka._transport import Flags, WireObserver
 from mmkuka.protocol._fields import FieldValue
-from mmkuka.protocol.profile import WireProfile
+from mmkuka.protocol.profile import COMMANDS, WireProfile
 
 __all__ = [
     "MSR_SW_PROJ",
@@ -71,8 +71,10 @@ COMMUNICATION_ERROR = int(Status.COMMUNICATION_ERROR)
 class FailedCount(Sequence[int]):
     """KRL's ``Failed_Count[1..3]``: indexed from 1 like the robot array.
 
-    ``Failed_Count[1]`` is the number of items beyond tolerance 1; index 0 raises
-    :class:`IndexError`; iterating yields the three counts in order.
+    ``Failed_Count[1]`` is the number of items beyond tolerance 1; ``[0]`` raises
+    :class:`IndexError` (KRL has no element 0). Otherwise a full read-only sequence of
+    the three counts in order: ``len``, iteration, ``reversed``, ``in``, ``count``,
+    ``index`` (which answers a KRL index, 1..3) and equality with tuples and lists.
     """
 
     __slots__ = ("_counts",)
@@ -98,6 +100,27 @@ class FailedCount(Sequence[int]):
 
     def __iter__(self) -> Iterator[int]:
         return iter(self._counts)
+
+    def __reversed__(self) -> Iterator[int]:
+        return reversed(self._counts)
+
+    def __contains__(self, value: object) -> bool:
+        return value in self._counts
+
+    def index(self, value: object, start: int = 1, stop: int = 4) -> int:
+        """The KRL index (1..3) of the first count equal to ``value``.
+
+        Raises:
+            ValueError: no count between ``start`` and ``stop`` (KRL indexes) equals it.
+        """
+        for krl_index in range(max(start, 1), min(stop, 4)):
+            if self._counts[krl_index - 1] == value:
+                return krl_index
+        raise ValueError(f"{value!r} is not in {self!r}")
+
+    def count(self, value: object) -> int:
+        """How many of the three counts equal ``value``."""
+        return self._counts.count(value)
 
     def __eq__(self, other: object) -> bool:
         if isinstance(other, FailedCount):
@@ -141,12 +164,6 @@ class EndMeasureOut(NamedTuple):
     MSR_Status: int
 
 
-def _flag(name: str, value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= Flags.SIZE:
-        raise InvalidArgument(name, value, f"must be a flag number 1..{Flags.SIZE}")
-    return value
-
-
 class KrlSession:
     """What ``MM_Init_Socket`` sets up: one robot's configuration and flags.
 
@@ -166,9 +183,10 @@ class KrlSession:
         calib_max_points: most points one ``MM_Calib`` drives to (more gives -99).
         sleep: the wait ``MM_Calib`` uses for ``Wait_time`` (tests inject a fake).
 
-    A session serialises its routines (a robot program is sequential): threads
-    sharing one wait for each other, each waiting no longer than its own
-    ``Time_Out`` for the exchange. Use one session per robot for parallelism.
+    A session serialises its routines (a robot program is sequential) with its
+    client's one lock: threads sharing one wait for each other, and each routine ends
+    within its own ``Time_Out`` from the moment it is called, waiting included. Use one
+    session per robot for parallelism.
     """
 
     def __init__(
@@ -182,7 +200,6 @@ class KrlSession:
     ) -> None:
         self.client = client
         self.robot: RobotMotion = robot if robot is not None else SimulatedRobot()
-        self._calls = threading.RLock()
         self._outcome = threading.local()
         self.calib_max_points = DEFAULT_MAX_POINTS
         self.sleep: Callable[[float], None] = time.sleep
@@ -214,40 +231,24 @@ class KrlSession:
     def __repr__(self) -> str:
         return f"KrlSession({self.client!r}, Time_Out={self.time_out}s)"
 
-    def _run(
-        self, routine: str, args: Mapping[str, object]
-    ) -> tuple[int, Mapping[str, FieldValue]]:
-        """Run one command; failures become status codes, as the KRL routine does."""
-        if not self._calls.acquire(timeout=self.time_out):
-            return self._busy(routine), self.client.codec.zero_outputs(routine)
-        try:
-            return self._run_locked(routine, args)
-        finally:
-            self._calls.release()
+    def _run(self, routine: str, *values: object) -> tuple[int, Mapping[str, FieldValue]]:
+        """Run one command; failures become status codes, as the KRL routine does.
 
-    def _run_locked(
-        self, routine: str, args: Mapping[str, object]
-    ) -> tuple[int, Mapping[str, FieldValue]]:
+        The deadline is fixed here, when the routine is called; the IN parameters are
+        named by the command table.
+        """
+        deadline = time.monotonic() + self.time_out
+        args = COMMANDS[routine].bind(values)
         try:
-            reply = self.client.request(routine, args, timeout=self.time_out)
+            reply = self.client.request(routine, args, deadline=deadline)
         except CommunicationError as exc:
             return self._communication_failed(routine, exc), self.client.codec.zero_outputs(routine)
         if reply.ok:
             self.last_error = None
         else:
-            self.last_error = MsrError(routine, reply.status)
+            self.last_error = MsrError(routine, reply.status, dict(list(args.items())[:3]))
             log.info("%s: server answered %s", routine, self.last_error)
         return reply.status, reply.outputs
-
-    def _busy(self, routine: str) -> int:
-        """-99 for a thread that waited ``Time_Out`` for another routine on this session."""
-        return self._communication_failed(
-            routine,
-            ReplyTimeout(
-                f"{routine}: another routine on this session was still running after "
-                f"Time_Out ({self.time_out} s)"
-            ),
-        )
 
     def _communication_failed(self, routine: str, exc: CommunicationError) -> int:
         """The one place where a failed exchange becomes -99 (kept and logged)."""
@@ -269,8 +270,7 @@ class KrlSession:
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
         """
-        status, _ = self._run("MSR_SW_PROJ", {"Robot_Id": Robot_Id, "Job": Job})
-        return status
+        return self._run("MSR_SW_PROJ", Robot_Id, Job)[0]
 
     def MSR_Start_Measure(
         self,
@@ -305,13 +305,11 @@ class KrlSession:
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
         """
-        customs = (Custom_int1, Custom_int2, Custom_int3, Custom_int4,
-                   Custom_int5, Custom_int6, Custom_int7, Custom_int8)  # fmt: skip
-        args: dict[str, object] = {
-            "RobotID": RobotID, "Piece_Name": Piece_Name, "Piece_SN": Piece_SN, "Qc_Mode": Qc_Mode,
-            **{f"Custom_int{i}": v for i, v in enumerate(customs, 1)},
-        }  # fmt: skip
-        status, out = self._run("MSR_Start_Measure", args)
+        status, out = self._run(
+            "MSR_Start_Measure", RobotID, Piece_Name, Piece_SN, Qc_Mode, Custom_int1,
+            Custom_int2, Custom_int3, Custom_int4, Custom_int5, Custom_int6, Custom_int7,
+            Custom_int8,
+        )  # fmt: skip
         return StartMeasureOut(int(out["MSR_Continuous_Mode"]), status)
 
     def MSR_Measure_Feature(self, RobotID: int, Index_Num: int) -> int:
@@ -328,8 +326,7 @@ class KrlSession:
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
         """
-        status, _ = self._run("MSR_Measure_Feature", {"RobotID": RobotID, "Index_Num": Index_Num})
-        return status
+        return self._run("MSR_Measure_Feature", RobotID, Index_Num)[0]
 
     def MSR_End_Measure(self, Robot_ID: int) -> EndMeasureOut:
         """Close the open task and get its judgement (803).
@@ -344,7 +341,7 @@ class KrlSession:
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
         """
-        status, out = self._run("MSR_End_Measure", {"Robot_ID": Robot_ID})
+        status, out = self._run("MSR_End_Measure", Robot_ID)
         counts = FailedCount([int(out[f"Failed_Count{i}"]) for i in (1, 2, 3)])
         return EndMeasureOut(int(out["Judge"]), counts, status)
 
@@ -362,8 +359,7 @@ class KrlSession:
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
         """
-        status, _ = self._run("MSR_Set_Piece_Info", {"Robot_Id": Robot_Id, "Piece_Sn": Piece_Sn})
-        return status
+        return self._run("MSR_Set_Piece_Info", Robot_Id, Piece_Sn)[0]
 
     def MSR_View_Piece_Data(self, Robot_Id: int, Piece_Sn: str) -> int:
         """Show a finished part's data in Mech-Metrics' main view (805).
@@ -379,8 +375,7 @@ class KrlSession:
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
         """
-        status, _ = self._run("MSR_View_Piece_Data", {"Robot_Id": Robot_Id, "Piece_Sn": Piece_Sn})
-        return status
+        return self._run("MSR_View_Piece_Data", Robot_Id, Piece_Sn)[0]
 
     def MM_Calib(
         self,
@@ -426,28 +421,24 @@ class KrlSession:
                 :class:`~mmkuka._calibration.MoveError` (a robot fault is not a
                 communication failure; the connection is closed first).
         """
+        deadline = time.monotonic() + self.time_out  # fixed when called, waiting included
         limit = self.calib_max_points if max_points is None else max_points
         check_calibration_args(Move_Type, Pos_Jps, Wait_time, Ext, limit)
-        mover = robot if robot is not None else self.robot
-        if not self._calls.acquire(timeout=self.time_out):
-            return self._busy("MM_Calib")
+        self.last_calibration = None
         try:
-            self.last_calibration = None
-            try:
-                result = self.client.calibrate(
-                    Move_Type, Pos_Jps, Wait_time, Ext, robot=mover, progress=progress,
-                    max_points=limit, timeout=self.time_out, sleep=self.sleep,
-                )  # fmt: skip
-            except CalibrationFailed as exc:
-                self.last_error, self.last_calibration = exc, exc.result
-                log.info("MM_Calib: server answered %s", exc)
-                return exc.status
-            except CommunicationError as exc:
-                return self._communication_failed("MM_Calib", exc)
-            self.last_error, self.last_calibration = None, result
-            return result.status
-        finally:
-            self._calls.release()
+            result = self.client.calibrate(
+                Move_Type, Pos_Jps, Wait_time, Ext, robot=robot or self.robot,
+                progress=progress, max_points=limit, timeout=self.time_out, sleep=self.sleep,
+                deadline=deadline,
+            )  # fmt: skip
+        except CalibrationFailed as exc:
+            self.last_error, self.last_calibration = exc, exc.result
+            log.info("MM_Calib: server answered %s", exc)
+            return exc.status
+        except CommunicationError as exc:
+            return self._communication_failed("MM_Calib", exc)
+        self.last_error, self.last_calibration = None, result
+        return result.status
 
     def close(self) -> None:
         """Close the session's persistent connection, if any; idempotent."""
@@ -512,7 +503,9 @@ def MM_Init_Socket(
         InvalidArgument: a flag number or ``Time_Out`` breaks its rule.
     """
     global _default_session
-    alive, recv = _flag("Alive_Flag", Alive_Flag), _flag("Recv_Flag", Recv_Flag)
+    rule = f"must be a flag number 1..{Flags.SIZE}"
+    alive = check_int("Alive_Flag", Alive_Flag, 1, Flags.SIZE, rule)
+    recv = check_int("Recv_Flag", Recv_Flag, 1, Flags.SIZE, rule)
     seconds = check_seconds("Time_Out", Time_Out)
     config = load_config(XML_Name, config_dir=config_dir)
     if config.alive_flag != alive:
@@ -551,91 +544,33 @@ def current_session() -> KrlSession:
     return session
 
 
-def MSR_SW_PROJ(Robot_Id: int, Job: int) -> int:
-    """Module-level form of :meth:`KrlSession.MSR_SW_PROJ` on the default session.
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
 
-    Raises:
-        NotInitializedError: ``MM_Init_Socket`` was not called yet.
+
+def _on_default_session(method: Callable[Concatenate[KrlSession, _P], _R]) -> Callable[_P, _R]:
+    """The module-level form of a :class:`KrlSession` routine, on the default session.
+
+    Typed with the method's own signature (mypy and IDEs see the KRL parameters); the
+    docstring is the method's, with a note on where it runs.
     """
-    return current_session().MSR_SW_PROJ(Robot_Id, Job)
 
+    @functools.wraps(method)
+    def on_default(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        return method(current_session(), *args, **kwargs)
 
-def MSR_Start_Measure(
-    RobotID: int,
-    Piece_Name: str,
-    Piece_SN: str,
-    Qc_Mode: int = 0,
-    Custom_int1: int = 0,
-    Custom_int2: int = 0,
-    Custom_int3: int = 0,
-    Custom_int4: int = 0,
-    Custom_int5: int = 0,
-    Custom_int6: int = 0,
-    Custom_int7: int = 0,
-    Custom_int8: int = 0,
-) -> StartMeasureOut:
-    """Module-level form of :meth:`KrlSession.MSR_Start_Measure` on the default session.
-
-    Raises:
-        NotInitializedError: ``MM_Init_Socket`` was not called yet.
-    """
-    return current_session().MSR_Start_Measure(
-        RobotID, Piece_Name, Piece_SN, Qc_Mode, Custom_int1, Custom_int2, Custom_int3,
-        Custom_int4, Custom_int5, Custom_int6, Custom_int7, Custom_int8,
-    )  # fmt: skip
-
-
-def MSR_Measure_Feature(RobotID: int, Index_Num: int) -> int:
-    """Module-level form of :meth:`KrlSession.MSR_Measure_Feature` on the default session.
-
-    Raises:
-        NotInitializedError: ``MM_Init_Socket`` was not called yet.
-    """
-    return current_session().MSR_Measure_Feature(RobotID, Index_Num)
-
-
-def MSR_End_Measure(Robot_ID: int) -> EndMeasureOut:
-    """Module-level form of :meth:`KrlSession.MSR_End_Measure` on the default session.
-
-    Raises:
-        NotInitializedError: ``MM_Init_Socket`` was not called yet.
-    """
-    return current_session().MSR_End_Measure(Robot_ID)
-
-
-def MSR_Set_Piece_Info(Robot_Id: int, Piece_Sn: str) -> int:
-    """Module-level form of :meth:`KrlSession.MSR_Set_Piece_Info` on the default session.
-
-    Raises:
-        NotInitializedError: ``MM_Init_Socket`` was not called yet.
-    """
-    return current_session().MSR_Set_Piece_Info(Robot_Id, Piece_Sn)
-
-
-def MSR_View_Piece_Data(Robot_Id: int, Piece_Sn: str) -> int:
-    """Module-level form of :meth:`KrlSession.MSR_View_Piece_Data` on the default session.
-
-    Raises:
-        NotInitializedError: ``MM_Init_Socket`` was not called yet.
-    """
-    return current_session().MSR_View_Piece_Data(Robot_Id, Piece_Sn)
-
-
-def MM_Calib(
-    Move_Type: int,
-    Pos_Jps: int,
-    Wait_time: float,
-    Ext: float,
-    *,
-    robot: RobotMotion | None = None,
-    progress: Callable[[CalibrationStep], None] | None = None,
-    max_points: int | None = None,
-) -> int:
-    """Module-level form of :meth:`KrlSession.MM_Calib` on the default session.
-
-    Raises:
-        NotInitializedError: ``MM_Init_Socket`` was not called yet.
-    """
-    return current_session().MM_Calib(
-        Move_Type, Pos_Jps, Wait_time, Ext, robot=robot, progress=progress, max_points=max_points
+    on_default.__doc__ = (
+        f"Module-level form of :meth:`KrlSession.{method.__name__}` on the default session "
+        "(the last ``MM_Init_Socket``).\n\n"
+        "Raises:\n    NotInitializedError: ``MM_Init_Socket`` was not called yet.\n"
     )
+    return on_default
+
+
+MSR_SW_PROJ = _on_default_session(KrlSession.MSR_SW_PROJ)
+MSR_Start_Measure = _on_default_session(KrlSession.MSR_Start_Measure)
+MSR_Measure_Feature = _on_default_session(KrlSession.MSR_Measure_Feature)
+MSR_End_Measure = _on_default_session(KrlSession.MSR_End_Measure)
+MSR_Set_Piece_Info = _on_default_session(KrlSession.MSR_Set_Piece_Info)
+MSR_View_Piece_Data = _on_default_session(KrlSession.MSR_View_Piece_Data)
+MM_Calib = _on_default_session(KrlSession.MM_Calib)

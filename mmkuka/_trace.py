@@ -34,14 +34,13 @@ connection event) as a JSON object::
 
 Writers flush after every line, so a crash or ``kill -9`` leaves at most the line
 being written incomplete. :class:`WireTracer` turns raw chunks into records (framing
-each connection and direction with its own :class:`~mmkuka.protocol._framing.LineBuffer`
-and decoding with the profile); :class:`ClientTracer` is the
-:data:`~mmkuka._transport.WireObserver` form used by ``Client(trace=...)``.
+each connection's two directions with a pair of :class:`~mmkuka.protocol.Connection`
+objects); :class:`ClientTracer` records a client's connection events as they happen
+(``Client(trace=...)``).
 """
 
 from __future__ import annotations
 
-import collections
 import datetime as _dt
 import json
 import logging
@@ -50,11 +49,11 @@ import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import IO, Any
 
-from mmkuka._errors import MmkukaError, ProtocolError
+from mmkuka._errors import MmkukaError, RemoteProtocolError, RequestError, TraceFormatError
 from mmkuka._status import describe
-from mmkuka._transport import WireObserver
-from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer
-from mmkuka.protocol.codec import RequestError, WireCodec
+from mmkuka.protocol._framing import DEFAULT_EOS, PADDING
+from mmkuka.protocol.codec import Reply, Request, WireCodec
+from mmkuka.protocol.connection import Connection, Role
 from mmkuka.protocol.profile import WireProfile, load_profile
 
 __all__ = [
@@ -74,7 +73,6 @@ __all__ = [
     "now",
     "read_trace",
     "show_bytes",
-    "tee_observer",
 ]
 
 log = logging.getLogger("mmkuka.trace")
@@ -85,13 +83,6 @@ EVENTS: tuple[str, ...] = ("open", "eof", "close", "error")
 """``dir`` values of connection events."""
 
 RecordSink = Callable[[dict[str, Any]], None]
-
-_PADDING = b" \t\r\n\x00"
-_MAX_ASKED = 1024
-
-
-class TraceFormatError(MmkukaError, ValueError):
-    """A trace file line is not a trace record (names the file and line)."""
 
 
 def now(seconds: float | None = None) -> str:
@@ -132,7 +123,7 @@ def make_record(
         "peer": peer,
         "dir": direction,
         "raw": raw.decode("latin-1"),
-        "record": (record if record is not None else raw.strip(_PADDING)).decode("latin-1"),
+        "record": (record if record is not None else raw.strip(PADDING)).decode("latin-1"),
         "decoded": dict(decoded) if decoded is not None else None,
         "error": error,
     }
@@ -360,64 +351,53 @@ def decode_record(
     return decoded, None, reply.routine
 
 
-# -- framing chunks into records -------------------------------------------------------
+# -- records from connection events -------------------------------------------------
 
 
-class _RawFramer:
-    """A :class:`LineBuffer` plus a mirror of its bytes, so each record keeps its raw form.
+def _request_decoded(codec: WireCodec, request: Request) -> dict[str, Any]:
+    names = codec.profile[request.routine].request
+    return {
+        "routine": request.routine,
+        "code": request.code,
+        "args": {name: request.args[name] for name in names},
+    }
 
-    The mirror holds exactly the bytes not yet attributed to a record: whatever the
-    LineBuffer consumed when it returned a record is that record's ``raw`` (including
-    blank padding it skipped before it).
+
+def _reply_decoded(reply: Reply) -> dict[str, Any]:
+    return {
+        "routine": reply.routine,
+        "code": reply.code,
+        "status": reply.status,
+        "ok": reply.ok,
+        "description": describe(reply.status),
+        "outputs": dict(reply.outputs) if reply.ok else {},
+    }
+
+
+class _Observed:
+    """One observed connection: the two protocol objects that decode its directions.
+
+    The robot's bytes are read by a server-role :class:`Connection` (it yields the
+    requests); the server's bytes by a robot-role one in relay mode, told of each
+    request, so that a reply is decoded as the answer to the oldest unanswered one.
     """
 
-    def __init__(self, eos: Sequence[bytes], limit: int) -> None:
-        self.buffer = LineBuffer(eos, limit)
-        self.mirror = bytearray()
-        self.ended = False
+    __slots__ = ("peer", "replies", "requests")
 
-    def feed(self, data: bytes) -> tuple[list[tuple[bytes, bytes]], tuple[bytes, str] | None]:
-        """Add a chunk; return the complete ``(raw, record)`` pairs and an overflow error."""
-        out: list[tuple[bytes, bytes]] = []
-        self.mirror += data
-        try:
-            self.buffer.feed(data)
-            while (record := self.buffer.next_record()) is not None:
-                used = len(self.mirror) - self.buffer.pending
-                out.append((bytes(self.mirror[:used]), record))
-                del self.mirror[:used]
-        except ProtocolError as exc:
-            # Over BUFFSIZE: report what is held and start afresh (the bytes still flow).
-            raw = bytes(self.mirror)
-            self.mirror.clear()
-            self.buffer.clear()
-            return out, (raw, str(exc))
-        return out, None
-
-    def finish(self) -> bytes | None:
-        """End of stream: return an unterminated leftover (not just padding), if any."""
-        self.ended = True
-        rest, self.mirror = bytes(self.mirror), bytearray()
-        self.buffer.clear()
-        return rest if rest.strip(_PADDING) else None
-
-
-class _ConnState:
-    def __init__(self, peer: str) -> None:
+    def __init__(self, peer: str, codec: WireCodec, eos: Sequence[bytes], limit: int) -> None:
         self.peer = peer
-        self.framers: dict[str, _RawFramer] = {}
-        # Routines of the requests not answered yet, oldest first: a reply answers the
-        # oldest (requests may be pipelined, and the two directions are observed by
-        # different threads, so a reply can be observed after the next request).
-        self.asked: collections.deque[str | None] = collections.deque(maxlen=_MAX_ASKED)
+        self.requests = Connection(Role.SERVER, codec, eos=eos, limit=limit)
+        self.replies = Connection(Role.ROBOT, codec, eos=eos, limit=limit, relay=True)
 
 
 class WireTracer:
-    """Frames raw chunks per connection and direction into decoded trace records.
+    """Writes trace records from connection events, or from raw chunks it decodes.
 
-    Sans-IO: the proxy, the client (through :class:`ClientTracer`) and the emulator
-    feed it bytes as seen on the wire; it never touches a socket. Thread-safe (one
-    lock; decoding one line is cheap next to a network round trip).
+    Sans-IO. The client hands it the events of its own connections (as a
+    :class:`~mmkuka._transport.ConnectionListener`: :class:`ClientTracer`); the proxy
+    feeds it the bytes it relays (:meth:`feed`), which it frames and decodes with one
+    pair of :class:`~mmkuka.protocol.Connection` objects per connection. Thread-safe
+    (one lock; a line is cheap next to a network round trip).
 
     Args:
         writer: where records go (a :class:`TraceWriter`), or ``None``.
@@ -447,10 +427,10 @@ class WireTracer:
         self.eos = tuple(eos)
         self.limit = limit
         self.on_record = on_record
-        self._conns: dict[int, _ConnState] = {}
+        self._conns: dict[int, _Observed] = {}
         self._lock = threading.Lock()
 
-    def _emit(self, record: dict[str, Any]) -> None:
+    def _emit(self, record: dict[str, Any]) -> dict[str, Any]:
         if self.writer is not None:
             self.writer.write(record)
         if self.on_record is not None:
@@ -458,28 +438,65 @@ class WireTracer:
                 self.on_record(record)
             except Exception:  # a display problem must not stop the trace
                 log.exception("trace record callback failed")
+        return record
 
-    def _state(self, conn: int, peer: str) -> _ConnState:
-        state = self._conns.get(conn)
-        if state is None:
-            state = self._conns[conn] = _ConnState(peer)
-        return state
+    def _make(self, conn: int, peer: str, direction: str, **fields: Any) -> dict[str, Any]:
+        return make_record(source=self.source, conn=conn, peer=peer, direction=direction,
+                           **fields)  # fmt: skip
+
+    # -- events ---------------------------------------------------------------------
 
     def event(
         self, conn: int, peer: str, kind: str, *, note: str | None = None, error: str | None = None
     ) -> dict[str, Any]:
         """Record a connection event (``open``, ``eof``, ``close`` or ``error``)."""
-        record = make_record(
-            source=self.source, conn=conn, peer=peer, direction=kind, error=error, note=note
-        )
         with self._lock:
-            self._emit(record)
-        return record
+            return self._emit(self._make(conn, peer, kind, error=error, note=note))
+
+    def request(
+        self, conn: int, peer: str, request: Request, *, ts: str | None = None
+    ) -> dict[str, Any]:
+        """Record a request as sent or received (its ``raw`` bytes)."""
+        decoded = _request_decoded(self.codec, request)
+        with self._lock:
+            return self._emit(
+                self._make(conn, peer, "request", raw=request.raw, decoded=decoded, ts=ts)
+            )
+
+    def reply(self, conn: int, peer: str, reply: Reply, *, ts: str | None = None) -> dict[str, Any]:
+        """Record a reply as received or sent (its ``raw`` bytes)."""
+        with self._lock:
+            return self._emit(
+                self._make(conn, peer, "reply", raw=reply.raw, decoded=_reply_decoded(reply), ts=ts)
+            )
+
+    def undecoded(
+        self,
+        conn: int,
+        peer: str,
+        direction: str,
+        error: RemoteProtocolError,
+        *,
+        ts: str | None = None,
+    ) -> dict[str, Any]:
+        """Record bytes that broke the protocol: a record that does not decode, or a
+        partial one (cut off, or over the BUFFSIZE limit)."""
+        with self._lock:
+            return self._emit(self._bad(conn, peer, direction, error, ts))
+
+    def _bad(
+        self, conn: int, peer: str, direction: str, error: RemoteProtocolError, ts: str | None
+    ) -> dict[str, Any]:
+        reason = error.reason if isinstance(error, RequestError) else str(error)
+        return self._make(conn, peer, direction, raw=error.raw, error=reason,
+                          partial=error.partial, ts=ts)  # fmt: skip
+
+    # -- raw chunks (the proxy) -------------------------------------------------------
 
     def open(self, conn: int, peer: str, *, note: str | None = None) -> dict[str, Any]:
-        """A connection opened: start its framing state and record ``open``."""
+        """A connection opened: start its decoding state and record ``open``."""
         with self._lock:
-            self._conns[conn] = _ConnState(peer)
+            self._conns[conn] = _Observed(peer, self.codec, self.eos, self.limit)
         return self.event(conn, peer, "open", note=note)
 
     def feed(
@@ -491,8 +508,7 @@ class WireTracer:
             conn, peer: the connection.
             direction: ``"request"`` or ``"reply"``.
             data: the bytes as received.
-            ts: when they were received (default: now), so that a relay can stamp
-                the time it read them even though it logs after forwarding.
+            ts: when they were received (default: now).
 
         Returns:
             The records completed by this chunk (already written).
@@ -500,87 +516,73 @@ class WireTracer:
         if direction not in RECORD_DIRECTIONS:
             raise ValueError(f"direction {direction!r} must be one of {RECORD_DIRECTIONS}")
         with self._lock:
-            state = self._state(conn, peer)
-            framer = state.framers.get(direction)
-            if framer is None:
-                framer = state.framers[direction] = _RawFramer(self.eos, self.limit)
-            if not data:
-                return self._finish(conn, state, direction, framer, "connection closed")
-            if framer.ended:
+            observed = self._conns.get(conn)
+            if observed is None:
+                observed = self._conns[conn] = _Observed(peer, self.codec, self.eos, self.limit)
+            side = observed.requests if direction == "request" else observed.replies
+            if side.closed:
                 return []  # data after EOF cannot happen on TCP; ignore rather than crash
-            pairs, overflow = framer.feed(data)
-            out = [self._line(conn, state, direction, raw, rec, ts) for raw, rec in pairs]
-            if overflow is not None:
-                raw, reason = overflow
-                out.append(self._bad(conn, state, direction, raw, reason, ts))
+            out: list[dict[str, Any]] = []
+            try:
+                side.receive_data(data)
+            except RemoteProtocolError as exc:  # over BUFFSIZE: report, the bytes still flow
+                out.append(self._emit(self._bad(conn, peer, direction, exc, ts)))
+            self._drain(conn, observed, direction, out, ts)
             return out
+
+    def _drain(
+        self,
+        conn: int,
+        observed: _Observed,
+        direction: str,
+        out: list[dict[str, Any]],
+        ts: str | None,
+    ) -> None:
+        side = observed.requests if direction == "request" else observed.replies
+        peer = observed.peer
+        while True:
+            try:
+                event = side.next_event()
+            except RequestError as exc:
+                observed.replies.expect(exc.routine)
+                out.append(self._emit(self._bad(conn, peer, direction, exc, ts)))
+                continue
+            except RemoteProtocolError as exc:
+                out.append(self._emit(self._bad(conn, peer, direction, exc, ts)))
+                if exc.partial:
+                    return  # the connection said all it had (cut off or over the limit)
+                continue
+            if isinstance(event, Request):
+                observed.replies.expect(event.routine)
+                decoded = _request_decoded(self.codec, event)
+            elif isinstance(event, Reply):
+                decoded = _reply_decoded(event)
+            else:  # NEED_DATA or ConnectionClosed
+                return
+            out.append(self._emit(self._make(conn, peer, direction, raw=event.raw,
+                                             decoded=decoded, ts=ts)))  # fmt: skip
 
     def close(self, conn: int, peer: str, *, note: str | None = None) -> list[dict[str, Any]]:
         """The connection closed: report unterminated leftovers, then record ``close``."""
         out: list[dict[str, Any]] = []
         with self._lock:
-            state = self._conns.pop(conn, None)
-            if state is not None:
-                for direction, framer in state.framers.items():
-                    if not framer.ended:
-                        out += self._finish(conn, state, direction, framer, "connection closed")
+            observed = self._conns.pop(conn, None)
+            if observed is not None:
+                for direction in RECORD_DIRECTIONS:
+                    side = observed.requests if direction == "request" else observed.replies
+                    if not side.closed:
+                        side.receive_data(b"")
+                        self._drain(conn, observed, direction, out, None)
         out.append(self.event(conn, peer, "close", note=note))
         return out
 
-    def _finish(
-        self, conn: int, state: _ConnState, direction: str, framer: _RawFramer, why: str
-    ) -> list[dict[str, Any]]:
-        rest = framer.finish()
-        if rest is None:
-            return []
-        reason = f"{why} in the middle of a record ({len(rest)} byte(s) without a record end)"
-        return [self._bad(conn, state, direction, rest, reason)]
-
-    def _bad(
-        self,
-        conn: int,
-        state: _ConnState,
-        direction: str,
-        raw: bytes,
-        reason: str,
-        ts: str | None = None,
-    ) -> dict[str, Any]:
-        record = make_record(
-            source=self.source, conn=conn, peer=state.peer, direction=direction,
-            raw=raw, error=reason, partial=True, ts=ts,
-        )  # fmt: skip
-        self._emit(record)
-        return record
-
-    def _line(
-        self,
-        conn: int,
-        state: _ConnState,
-        direction: str,
-        raw: bytes,
-        line: bytes,
-        ts: str | None,
-    ) -> dict[str, Any]:
-        if direction == "request":
-            decoded, error, routine = decode_record(self.codec, direction, line)
-            state.asked.append(routine)
-        else:
-            asked = state.asked.popleft() if state.asked else None
-            decoded, error, _ = decode_record(self.codec, direction, line, asked)
-        record = make_record(
-            source=self.source, conn=conn, peer=state.peer, direction=direction,
-            raw=raw, record=line, decoded=decoded, error=error, ts=ts,
-        )  # fmt: skip
-        self._emit(record)
-        return record
-
 
 class ClientTracer(WireTracer):
-    """A :data:`~mmkuka._transport.WireObserver` writing the client's side of the wire.
+    """The trace writer of ``Client(trace=...)``: records its connections' events.
 
-    ``tx`` chunks are framed as requests, ``rx`` chunks as replies (``rx`` with no
-    bytes is the server's EOF); ``open``/``close`` become events. Use it as
-    ``Client(observer=ClientTracer(writer))`` or, simpler, ``Client(trace=path)``.
+    A :class:`~mmkuka._transport.ConnectionListener`: the transport hands it each
+    request as sent and each reply as decoded by the connection, so nothing is framed
+    or decoded twice.
     """
 
     def __init__(
@@ -605,25 +607,32 @@ class ClientTracer(WireTracer):
         if self.owns_writer and self.writer is not None:
             self.writer.close()
 
-    def __call__(self, event: str, conn_id: int, peer: str, data: bytes) -> None:
-        """Observe one wire event (the ``WireObserver`` signature)."""
-        if event == "open":
-            self.open(conn_id, peer)
-        elif event == "tx":
-            self.feed(conn_id, peer, "request", data)
-        elif event == "rx":
-            self.feed(conn_id, peer, "reply", data)
-        elif event == "close":
-            self.close(conn_id, peer)
-        # The transport emits no other event; an unknown one is ignored.
+    def __call__(
+        self, kind: str, conn_id: int, peer: str, event: Request | Reply | Exception | None
+    ) -> None:
+        """Record one connection event (the ``ConnectionListener`` signature)."""
+        if kind == "request" and isinstance(event, Request):
+            if event.routine in self.profile.commands:
+                self.request(conn_id, peer, event)
+            else:  # a raw line from ``mmkuka send``: decoded as a server would
+                decoded, error, _ = decode_record(self.codec, "request", event.raw.strip(PADDING))
+                with self._lock:
+                    self._emit(self._make(conn_id, peer, "request", raw=event.raw,
+                                          decoded=decoded, error=error))  # fmt: skip
+        elif kind == "reply" and isinstance(event, Reply):
+            self.reply(conn_id, peer, event)
+        elif kind == "error" and isinstance(event, RemoteProtocolError):
+            if event.raw:
+                self.undecoded(conn_id, peer, "reply", event)
+        elif kind in ("open", "close"):
+            self.event(conn_id, peer, kind)
+        # "eof" is implied by what follows (a partial record or the close).
 
 
 def client_tracer(
     trace: str | os.PathLike[str] | TraceWriter,
     *,
     profile: WireProfile | str | os.PathLike[str] | None = None,
-    eos: Sequence[bytes] = DEFAULT_EOS,
-    limit: int = 65534,
 ) -> ClientTracer:
     """The tracer behind ``Client(trace=...)``: opens a path, or uses a given writer.
 
@@ -634,28 +643,10 @@ def client_tracer(
         OSError: the trace file cannot be opened.
     """
     if isinstance(trace, TraceWriter):
-        return ClientTracer(trace, profile=profile, eos=eos, limit=limit)
-    tracer = ClientTracer(TraceWriter(trace), profile=profile, eos=eos, limit=limit)
+        return ClientTracer(trace, profile=profile)
+    tracer = ClientTracer(TraceWriter(trace), profile=profile)
     tracer.owns_writer = True
     return tracer
-
-
-def tee_observer(*observers: WireObserver | None) -> WireObserver:
-    """One wire observer calling each given one in turn (``None`` entries skipped).
-
-    Each call is guarded on its own, so a failing observer neither stops the others
-    nor reaches the exchange.
-    """
-    chosen = [o for o in observers if o is not None]
-
-    def observe(event: str, conn_id: int, peer: str, data: bytes) -> None:
-        for observer in chosen:
-            try:
-                observer(event, conn_id, peer, data)
-            except Exception:  # a broken observer must never break the exchange
-                log.exception("wire observer %r failed on %s", observer, event)
-
-    return observe
 
 
 # -- display ----------------------------------------------------------------------------

@@ -1,19 +1,22 @@
-"""Transport: TCP connections, deadlines, connect retries and KUKA-style flags.
+"""Transport: the synchronous I/O loop around :class:`mmkuka.protocol.Connection`.
 
 The KUKA routines open a connection per command, send one line, read one record and
 close (``persistent=False``, the default). ``persistent=True`` keeps one connection
-for many commands (a Python convenience; ABB/YASKAWA style).
+for many commands (a Python convenience; ABB/YASKAWA style). Framing, decoding and
+the state of each connection belong to its :class:`~mmkuka.protocol.Connection`; this
+module only moves bytes, keeps time and mirrors KUKA's flags.
 
 Guarantees, by construction:
 
-* Connect attempts are retried (tenacity) only on refused/reset/unreachable, and only
-  until ``min(connect_timeout, call deadline)`` — like ``EKI_Open``
-  (``connect_timeout`` 0: the call deadline alone).
-* A request is never sent twice: there is no retry once connected. A persistent
-  connection found closed by the peer is replaced *before* any byte is sent.
-* Every wait is bounded by the call's deadline on :func:`time.monotonic`.
+* One lock per transport: a routine waiting for another spends its own deadline.
+* A routine's deadline is fixed when it is called; waiting for the lock, connecting
+  (``connect_timeout`` is an inner bound, like ``EKI_Open``; 0: none), sending and
+  receiving all spend it.
+* Connect attempts are retried (tenacity) only on refused/reset/unreachable, and
+  never once connected: a request is never sent twice. A persistent connection found
+  closed by the peer is replaced *before* any byte is sent.
 * Every socket is closed on every path; failures surface as
-  :class:`~mmkuka._errors.CommunicationError` subclasses, never bare ``OSError``.
+  :class:`~mmkuka.CommunicationError` subclasses, never bare ``OSError``.
 """
 
 from __future__ import annotations
@@ -24,19 +27,30 @@ import logging
 import socket
 import threading
 import time
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any, ClassVar, Protocol
 
 import attrs
 import tenacity
 
-from mmkuka._errors import CommunicationError, ReplyTimeout
-from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer
+from mmkuka._errors import (
+    CommunicationError,
+    ConnectError,
+    ConnectTimeout,
+    RemoteProtocolError,
+    ReplyTimeout,
+)
+from mmkuka.protocol._framing import DEFAULT_EOS, PADDING
+from mmkuka.protocol.codec import Reply, Request, WireCodec, default_codec
+from mmkuka.protocol.connection import NEED_DATA, Connection, Role
+from mmkuka.protocol.profile import DEFAULT_PROFILE, WireProfile
 
 __all__ = [
-    "Channel",
     "ConnectPolicy",
+    "ConnectionListener",
     "Flags",
+    "Link",
     "Transport",
     "WireObserver",
 ]
@@ -45,17 +59,31 @@ log = logging.getLogger("mmkuka.transport")
 wire_log = logging.getLogger("mmkuka.wire")
 
 WireObserver = Callable[[str, int, str, bytes], None]
-"""``observer(event, connection_id, peer, data)``; event is open, tx, rx or close."""
+"""``observer(event, connection_id, peer, data)``; event is open, tx, rx or close.
+
+``tx`` carries a request's bytes as sent, ``rx`` a reply record's bytes as received
+(terminator included; ``b""`` when the server closed).
+"""
+
+
+class ConnectionListener(Protocol):
+    """Receives the events of a transport's connections (the trace writer is one).
+
+    ``kind`` is ``open``, ``request`` (a :class:`~mmkuka.protocol.Request` as sent,
+    bytes in ``raw``), ``reply`` (a :class:`~mmkuka.protocol.Reply` as received),
+    ``error`` (a :class:`~mmkuka.RemoteProtocolError` whose ``raw`` holds the bytes at
+    fault), ``eof`` (the server closed) or ``close``.
+    """
+
+    def __call__(
+        self, kind: str, conn_id: int, peer: str, event: Request | Reply | Exception | None
+    ) -> None: ...
+
 
 _RETRYABLE_ERRNOS = frozenset(
-    {
-        errno.ECONNREFUSED,
-        errno.ECONNRESET,
-        errno.ECONNABORTED,
-        errno.ENETUNREACH,
-        errno.EHOSTUNREACH,
-    }
-)
+    {errno.ECONNREFUSED, errno.ECONNRESET, errno.ECONNABORTED, errno.ENETUNREACH,
+     errno.EHOSTUNREACH}
+)  # fmt: skip
 _connection_ids = itertools.count(1)
 
 
@@ -108,191 +136,74 @@ class ConnectPolicy:
 
 
 class _DeadlinePassed(TimeoutError):
-    """The connect window closed before another attempt could start."""
+    """No time was left to start another connect attempt."""
 
 
 def _retryable(exc: BaseException) -> bool:
-    return (
-        isinstance(exc, OSError)
-        and not isinstance(exc, TimeoutError)
-        and (
-            isinstance(exc, (ConnectionRefusedError, ConnectionResetError, ConnectionAbortedError))
-            or exc.errno in _RETRYABLE_ERRNOS
-        )
+    """Refused, reset or unreachable: the server may come up; anything else is final."""
+    return isinstance(exc, OSError) and (
+        isinstance(exc, (ConnectionRefusedError, ConnectionResetError, ConnectionAbortedError))
+        or (not isinstance(exc, TimeoutError) and exc.errno in _RETRYABLE_ERRNOS)
     )
 
 
-def _literal_address(host: str, port: int) -> tuple[str, int, socket.AddressFamily, Any] | None:
-    """``(host, port, family, sockaddr)`` when ``host`` is an IP address literal.
+def _literal_address(host: str, port: int) -> tuple[socket.AddressFamily, Any] | None:
+    """``(family, sockaddr)`` when ``host`` is an IP address literal, else None.
 
-    That is what ``getaddrinfo`` answers for it (one address), worked out once instead
-    of at every connect. None for a name (resolved at each connect) or an odd port.
+    That is what ``getaddrinfo`` answers for it, worked out once instead of at every
+    connect. None for a name (resolved at each connect) or an odd port.
     """
     if type(port) is not int or not 1 <= port <= 65535:
         return None
-    try:
-        socket.inet_pton(socket.AF_INET, host)
-        return (host, port, socket.AF_INET, (host, port))
-    except (OSError, ValueError, TypeError):
-        pass
-    try:
-        socket.inet_pton(socket.AF_INET6, host)  # no "%scope": that is left to getaddrinfo
-        return (host, port, socket.AF_INET6, (host, port, 0, 0))
-    except (OSError, ValueError, TypeError):
-        return None
+    for family, address in (
+        (socket.AF_INET, (host, port)),
+        (socket.AF_INET6, (host, port, 0, 0)),  # no "%scope": that is left to getaddrinfo
+    ):
+        try:
+            socket.inet_pton(family, host)
+        except (OSError, ValueError, TypeError):
+            continue
+        return family, address
+    return None
 
 
-class _AliveFlag:
-    """KUKA's alive flag for one transport: ON while any of its connections is open.
+class Link:
+    """One open TCP connection and its :class:`~mmkuka.protocol.Connection`.
 
-    A calibration runs on its own connection beside a persistent one, so a count of
-    open connections decides the flag, not the last open or close.
+    What a routine talks over while it holds its transport's lock; made by
+    :meth:`Transport.link`. Not thread-safe on its own (the lock makes it so).
+
+    Attributes:
+        conn: the protocol state.
+        id: the connection id (unique in this process, used in traces).
+        peer: ``host:port``.
     """
 
-    __slots__ = ("_flags", "_index", "_lock", "_open")
+    __slots__ = ("_sock", "_transport", "conn", "id", "peer")
 
-    def __init__(self, flags: Flags, index: int) -> None:
-        self._flags = flags
-        self._index = index
-        self._lock = threading.Lock()
-        self._open = 0
-
-    def opened(self) -> None:
-        with self._lock:
-            self._open += 1
-            self._flags[self._index] = True
-
-    def closed(self) -> None:
-        with self._lock:
-            self._open -= 1
-            if self._open == 0:
-                self._flags[self._index] = False
-
-
-class Channel:
-    """One open TCP connection with its own receive buffer.
-
-    Use :meth:`send` and :meth:`receive`; both take an absolute deadline on
-    :func:`time.monotonic`. Not thread-safe: one user at a time.
-    """
-
-    def __init__(
-        self,
-        sock: socket.socket,
-        peer: str,
-        buffer: LineBuffer,
-        flags: Flags | None,
-        alive: _AliveFlag | None,
-        recv_flag: int | None,
-        observer: WireObserver | None,
-    ) -> None:
-        self.id = next(_connection_ids)
-        self.peer = peer
+    def __init__(self, transport: Transport, sock: socket.socket) -> None:
+        self._transport = transport
         self._sock: socket.socket | None = sock
-        self._buffer = buffer
-        self._flags = flags
-        self._alive = alive
-        self._recv_flag = recv_flag
-        self._observer = observer
-        if alive is not None:
-            alive.opened()
-        if observer is not None:
-            self._emit("open", b"")
+        self.conn = Connection(
+            Role.ROBOT, transport.codec, eos=transport.eos, limit=transport.buffer_limit
+        )
+        self.id = next(_connection_ids)
+        self.peer = transport.peer
+        transport._opened(self)
 
     @property
     def closed(self) -> bool:
         """True once :meth:`close` ran."""
         return self._sock is None
 
-    def _set_flag(self, index: int | None, value: bool) -> None:
-        if self._flags is not None and index is not None:
-            self._flags[index] = value
+    def reusable(self) -> bool:
+        """True if a new request may go out now (checked without waiting).
 
-    def _emit(self, event: str, data: bytes) -> None:
-        if self._observer is not None:
-            try:
-                self._observer(event, self.id, self.peer, data)
-            except Exception:  # a broken trace must never break the robot's exchange
-                log.exception("wire observer failed on %s", event)
-
-    def _require(self) -> socket.socket:
-        if self._sock is None:
-            raise CommunicationError(f"connection {self.id} to {self.peer} is closed")
-        return self._sock
-
-    def send(self, data: bytes, deadline: float) -> None:
-        """Send all of ``data`` before ``deadline``.
-
-        Raises:
-            ReplyTimeout: the deadline passed (some bytes may have been sent).
-            CommunicationError: the send failed.
-        """
-        sock = self._require()
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            raise ReplyTimeout(f"deadline passed before sending to {self.peer}")
-        if wire_log.isEnabledFor(logging.DEBUG):
-            wire_log.debug("tx %s #%d %r", self.peer, self.id, data)
-        if self._observer is not None:
-            self._emit("tx", data)
-        try:
-            sock.settimeout(remaining)
-            sock.sendall(data)
-        except TimeoutError:
-            raise ReplyTimeout(f"send to {self.peer} timed out") from None
-        except OSError as exc:
-            raise CommunicationError(f"send to {self.peer} failed: {exc}") from exc
-
-    def receive(self, deadline: float) -> bytes:
-        """Return the next complete record (stripped) before ``deadline``.
-
-        Raises:
-            ReplyTimeout: no complete record before the deadline.
-            ~mmkuka._errors.ProtocolError: over the BUFFSIZE limit, or closed mid-record.
-            CommunicationError: the peer closed or reset before replying.
-        """
-        sock = self._require()
-        buffer = self._buffer
-        while True:
-            record = buffer.next_record()
-            if record is not None:
-                # The record is read now; the flag stays on only if another is waiting.
-                flags, recv_flag = self._flags, self._recv_flag
-                if flags is not None and recv_flag is not None:
-                    flags[recv_flag] = buffer.has_record()
-                return record
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise ReplyTimeout(
-                    f"no complete reply from {self.peer} before the deadline"
-                    f" ({buffer.pending} byte(s) of an unfinished record held)"
-                )
-            try:
-                sock.settimeout(remaining)
-                data = sock.recv(65536)
-            except TimeoutError:
-                continue  # the loop re-checks the deadline and raises ReplyTimeout
-            except OSError as exc:
-                raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
-            if not data:
-                self._emit("rx", b"")
-                buffer.feed_eof()  # raises ProtocolError when a record was cut off
-                raise CommunicationError(f"{self.peer} closed the connection before replying")
-            if wire_log.isEnabledFor(logging.DEBUG):
-                wire_log.debug("rx %s #%d %r", self.peer, self.id, data)
-            if self._observer is not None:
-                self._emit("rx", data)
-            buffer.feed(data)
-
-    def is_reusable(self) -> bool:
-        """True if a new request can go out on this connection (checked without waiting).
-
-        False when closed, when unread bytes are held (a stray extra reply would be
-        taken for the answer to the next request), or when the peer closed, reset or
-        sent something unasked.
+        False when closed, when the connection's state forbids it, or when the peer
+        closed, reset or sent something unasked since the last reply.
         """
         sock = self._sock
-        if sock is None or self._buffer.pending:
+        if sock is None or not self.conn.reusable:
             return False
         try:
             # A non-blocking peek works for any descriptor number (select() does not
@@ -305,44 +216,129 @@ class Channel:
             return False
         return False  # b"": the peer closed; bytes: something unasked arrived
 
+    def exchange(self, request: Request, deadline: float) -> Reply:
+        """Send ``request`` and return its reply, before ``deadline``.
+
+        Raises:
+            ReplyTimeout: the deadline passed.
+            RemoteProtocolError: the reply (or something before it) breaks the protocol.
+            CommunicationError: send or receive failed, or the peer closed first.
+        """
+        return self._exchange(self.conn.send(request), request, deadline)
+
+    def exchange_line(self, data: bytes, routine: str | None, deadline: float) -> Reply:
+        """Send a line as it is (``mmkuka send``); the reply is decoded as ``routine``'s
+        or, for None, by its own command code. Raises as :meth:`exchange`."""
+        return self._exchange(self.conn.send_raw(data, routine), None, deadline)
+
+    def _exchange(self, data: bytes, request: Request | None, deadline: float) -> Reply:
+        sock = self._sock
+        if sock is None:
+            raise CommunicationError(f"connection {self.id} to {self.peer} is closed")
+        transport = self._transport
+        if wire_log.isEnabledFor(logging.DEBUG):
+            wire_log.debug("tx %s #%d %r", self.peer, self.id, data)
+        if transport._listening:
+            transport._notify("request", self, request or Request("?", 0, {}, data), data)
+        conn = self.conn
+        try:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise ReplyTimeout(f"deadline passed before sending to {self.peer}")
+            sock.settimeout(remaining)
+            sock.sendall(data)
+        except TimeoutError:
+            conn.send_failed()
+            raise ReplyTimeout(f"send to {self.peer} timed out") from None
+        except OSError as exc:
+            conn.send_failed()
+            raise CommunicationError(f"send to {self.peer} failed: {exc}") from exc
+        while True:
+            try:
+                event = conn.next_event()
+            except RemoteProtocolError as exc:
+                if transport._listening:
+                    transport._notify("error", self, exc, exc.raw)
+                raise
+            if event is NEED_DATA:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    error = ReplyTimeout(
+                        f"no complete reply from {self.peer} before the deadline"
+                        f" ({conn.pending} byte(s) of an unfinished record held)"
+                    )
+                    error.raw = conn.held()
+                    raise error
+                try:
+                    sock.settimeout(remaining)
+                    chunk = sock.recv(65536)
+                except TimeoutError:
+                    continue  # the loop re-checks the deadline and raises ReplyTimeout
+                except OSError as exc:
+                    raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
+                if wire_log.isEnabledFor(logging.DEBUG):
+                    wire_log.debug("rx %s #%d %r", self.peer, self.id, chunk)
+                if not chunk and transport._listening:
+                    transport._notify("eof", self, None, b"")
+                try:
+                    conn.receive_data(chunk)
+                except RemoteProtocolError as exc:
+                    if transport._listening:
+                        transport._notify("error", self, exc, exc.raw)
+                    raise
+                continue
+            if isinstance(event, Reply):
+                if transport._recv_flag is not None:
+                    # The record is read now; the flag stays on only if another waits.
+                    transport._set_flag(transport._recv_flag, conn.has_record())
+                if transport._listening:
+                    transport._notify("reply", self, event, event.raw)
+                return event
+            raise CommunicationError(f"{self.peer} closed the connection before replying")
+
     def close(self) -> None:
-        """Close the socket and drop the flags; idempotent."""
+        """Close the socket and drop the flags; idempotent.
+
+        Bytes of a record that never got its end are reported to the listener first
+        (as a partial record), so a trace shows what the server did send.
+        """
         sock, self._sock = self._sock, None
         if sock is None:
             return
+        transport = self._transport
+        if transport._listening and self.conn.pending and not self.conn.closed:
+            held = self.conn.take_unfinished()
+            if held.strip(PADDING):
+                cut = RemoteProtocolError(
+                    f"closed by us with {len(held)} byte(s) of an unfinished record held",
+                    raw=held,
+                    partial=True,
+                )
+                transport._notify("error", self, cut, held)
         try:
             sock.close()
         finally:
-            if self._alive is not None:
-                self._alive.closed()
-            if self._flags is not None:
-                self._set_flag(self._recv_flag, False)
-            if self._observer is not None:
-                self._emit("close", b"")
-
-    def __enter__(self) -> Channel:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+            transport._closed(self)
 
 
 class Transport:
-    """Opens channels to one server and runs request/record exchanges.
+    """Opens links to one server and runs request/reply exchanges over them.
 
     Args:
         host, port: the server.
+        profile: the wire profile (or a prepared codec) the connections speak.
         connect_timeout: seconds for all connect attempts together (XML ``TIMEOUT
-            Connect``); a call's own deadline can cut it shorter.
+            Connect``); a call's own deadline can cut it shorter; 0: no separate bound.
         eos: end-string alternatives of a reply record.
         buffer_limit: most bytes held without a complete record (``BUFFSIZE``).
         flags, alive_flag, recv_flag: where to mirror KUKA's alive/receive flags.
         persistent: keep one connection open between exchanges.
-        observer: called with every wire event (for traces).
+        observer: called with every wire event as bytes (:data:`WireObserver`).
+        listener: called with every connection event (:class:`ConnectionListener`).
         connect_policy: retry waits.
         sleep: the sleep used between connect attempts (tests inject a fake).
 
-    Thread-safe: exchanges on one transport are serialised by a lock.
+    Thread-safe: exchanges on one transport are serialised by its one lock.
     """
 
     def __init__(
@@ -350,6 +346,7 @@ class Transport:
         host: str,
         port: int,
         *,
+        profile: WireProfile | WireCodec = DEFAULT_PROFILE,
         connect_timeout: float = 2.0,
         eos: Sequence[bytes] = DEFAULT_EOS,
         buffer_limit: int = 65534,
@@ -358,41 +355,94 @@ class Transport:
         recv_flag: int | None = None,
         persistent: bool = False,
         observer: WireObserver | None = None,
+        listener: ConnectionListener | None = None,
         connect_policy: ConnectPolicy | None = None,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         self.host = host
         self.port = port
         self.peer = f"{host}:{port}"
+        if isinstance(profile, WireCodec):
+            self.codec = profile
+        else:
+            self.codec = default_codec() if profile is DEFAULT_PROFILE else WireCodec(profile)
         self.connect_timeout = connect_timeout
         self.eos = tuple(eos)
         self.buffer_limit = buffer_limit
         self.flags = flags
-        self.alive_flag = alive_flag
-        self.recv_flag = recv_flag
         self.persistent = persistent
         self.observer = observer
+        self.listener = listener
         self.connect_policy = connect_policy or ConnectPolicy()
         self._sleep = sleep
         self._lock = threading.Lock()
-        self._channel: Channel | None = None
+        self._link: Link | None = None
         self._literal = _literal_address(host, port)
-        self._alive = (
-            _AliveFlag(flags, alive_flag) if flags is not None and alive_flag is not None else None
-        )
+        self._alive_flag = alive_flag if flags is not None else None
+        self._recv_flag = recv_flag if flags is not None else None
+        self._listening = observer is not None or listener is not None
+
+    # -- events ---------------------------------------------------------------------
+
+    def _set_flag(self, index: int, value: bool) -> None:
+        assert self.flags is not None
+        self.flags[index] = value
+
+    def _notify(
+        self, kind: str, link: Link, event: Request | Reply | Exception | None, data: bytes
+    ) -> None:
+        """Hand one connection event to the listener and the byte observer."""
+        for call in (self._notify_listener, self._notify_observer):
+            try:
+                call(kind, link, event, data)
+            except Exception:  # a broken trace must never break the robot's exchange
+                log.exception("wire observer failed on %s", kind)
+
+    def _notify_listener(
+        self, kind: str, link: Link, event: Request | Reply | Exception | None, data: bytes
+    ) -> None:
+        if self.listener is not None:
+            self.listener(kind, link.id, link.peer, event)
+
+    _OBSERVED: ClassVar[dict[str, str]] = {
+        "open": "open", "request": "tx", "reply": "rx", "error": "rx", "eof": "rx",
+        "close": "close",
+    }  # fmt: skip
+
+    def _notify_observer(
+        self, kind: str, link: Link, event: Request | Reply | Exception | None, data: bytes
+    ) -> None:
+        if self.observer is not None and (kind != "error" or data):
+            self.observer(self._OBSERVED[kind], link.id, link.peer, data)
+
+    def _opened(self, link: Link) -> None:
+        if self._alive_flag is not None:
+            self._set_flag(self._alive_flag, True)
+        if self._listening:
+            self._notify("open", link, None, b"")
+
+    def _closed(self, link: Link) -> None:
+        if self._alive_flag is not None:
+            self._set_flag(self._alive_flag, False)
+        if self._recv_flag is not None:
+            self._set_flag(self._recv_flag, False)
+        if self._listening:
+            self._notify("close", link, None, b"")
+
+    # -- connecting -----------------------------------------------------------------
 
     def _connect_once(self, connect_deadline: float) -> socket.socket:
         remaining = connect_deadline - time.monotonic()
         if remaining <= 0:
             raise _DeadlinePassed("connect deadline passed")
         literal = self._literal
-        if literal is not None and literal[0] == self.host and literal[1] == self.port:
+        if literal is not None:
             # An IP address: what getaddrinfo would answer is known, so connect directly
             # (the KUKA way connects once per command; this is its hot path).
-            sock = socket.socket(literal[2], socket.SOCK_STREAM)
+            sock = socket.socket(literal[0], socket.SOCK_STREAM)
             try:
                 sock.settimeout(remaining)
-                sock.connect(literal[3])
+                sock.connect(literal[1])
             except BaseException:
                 sock.close()
                 raise
@@ -401,142 +451,126 @@ class Transport:
                 sock = socket.create_connection((self.host, self.port), timeout=remaining)
             except UnicodeError as exc:  # the IDNA codec rejects the name; not an OSError
                 raise OSError(errno.EINVAL, f"bad host name {self.host[:40]!r}: {exc}") from exc
-        # Not every socket family supports it; it only costs latency if missing.
         try:  # noqa: SIM105 - once per connection; cheaper than contextlib.suppress
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        except OSError:
+        except OSError:  # not every socket family has it; it only costs latency
             pass
         return sock
 
-    def open_channel(self, deadline: float) -> Channel:
-        """Connect (with retries) before ``min(now + connect_timeout, deadline)``.
+    def _connect(self, deadline: float) -> socket.socket:
+        """Connect (retrying refusals) before ``min(now + connect_timeout, deadline)``.
 
         Raises:
-            ReplyTimeout: no connection before the deadline.
-            CommunicationError: the last attempt failed (refused, unreachable, ...).
+            ConnectTimeout: no connection before the deadline.
+            ConnectError: the last attempt failed (refused, unreachable, ...).
         """
         start = time.monotonic()
-        # TIMEOUT Connect="0" sets no separate connect limit: the call's deadline bounds it.
-        connect_deadline = (
-            min(start + self.connect_timeout, deadline) if self.connect_timeout > 0 else deadline
+        limit = (
+            deadline if self.connect_timeout <= 0 else min(deadline, start + self.connect_timeout)
         )
         try:
-            # Fast path: almost every connect succeeds at once, so the retry machinery
-            # is only built when the first attempt fails in a retryable way.
-            sock = self._connect_once(connect_deadline)
+            return self._connect_once(limit)  # nearly every connect succeeds at once
         except OSError as exc:
-            if not _retryable(exc):
-                error = self._connect_error(exc, start)
-                raise error from error.__cause__
-            log.debug("connect to %s failed (%s); retrying", self.peer, exc)
-            sock = self._connect_with_retries(connect_deadline, start, exc)
-        buffer = LineBuffer(self.eos, self.buffer_limit)
-        return Channel(
-            sock, self.peer, buffer, self.flags, self._alive, self.recv_flag, self.observer
-        )
+            first = exc
+        if _retryable(first):
+            policy = self.connect_policy
+            backoff = tenacity.wait_exponential(
+                multiplier=policy.first_wait_s, max=policy.max_wait_s
+            ) + tenacity.wait_random(0, policy.jitter_s)
 
-    def _connect_error(self, exc: OSError, start: float) -> CommunicationError:
-        if isinstance(exc, TimeoutError):
-            elapsed = time.monotonic() - start
-            return ReplyTimeout(f"connect to {self.peer} timed out after {elapsed:.3f} s")
-        error = CommunicationError(f"connect to {self.peer} failed: {exc}")
-        error.__cause__ = exc
-        return error
+            def wait(state: tenacity.RetryCallState) -> float:
+                # Never sleep past the connect window: the last attempt comes at its end.
+                return min(backoff(state), max(0.0, limit - time.monotonic()))
 
-    def _connect_with_retries(
-        self, connect_deadline: float, start: float, first: OSError
-    ) -> socket.socket:
-        refused = [first]  # the latest retryable failure: the reason if time runs out
-
-        def attempt() -> socket.socket:
+            retrying = tenacity.Retrying(
+                stop=tenacity.stop_after_delay(max(0.0, limit - time.monotonic())),
+                wait=wait,
+                retry=tenacity.retry_if_exception(_retryable),
+                sleep=self._sleep,
+                before_sleep=tenacity.before_sleep_log(log, logging.DEBUG),
+                reraise=True,
+            )
             try:
-                return self._connect_once(connect_deadline)
+                return retrying(self._connect_once, limit)
+            except _DeadlinePassed:
+                pass  # time ran out between refusals: report the refusal, not a timeout
             except OSError as exc:
-                if _retryable(exc):
-                    refused[0] = exc
-                raise
+                first = exc
+        elapsed = time.monotonic() - start
+        if isinstance(first, TimeoutError):
+            raise ConnectTimeout(
+                f"connect to {self.peer} timed out after {elapsed:.3f} s"
+            ) from None
+        raise ConnectError(
+            f"connect to {self.peer} failed after {elapsed:.3f} s: {first}"
+        ) from first
 
-        policy = self.connect_policy
-        base_wait = tenacity.wait_exponential(
-            multiplier=policy.first_wait_s, max=policy.max_wait_s
-        ) + tenacity.wait_random(0, policy.jitter_s)
+    # -- exchanges ------------------------------------------------------------------
 
-        def wait(state: Any) -> float:
-            # Never sleep past the connect deadline: the last attempt still gets a turn.
-            return float(
-                max(0.0, min(base_wait(state), connect_deadline - time.monotonic() - 0.001))
+    def _acquire(self, deadline: float) -> None:
+        lock = self._lock
+        if not lock.acquire(blocking=False) and not lock.acquire(
+            timeout=max(0.0, deadline - time.monotonic())
+        ):
+            raise ReplyTimeout(
+                f"another routine on this connection to {self.peer} was still running "
+                "at the deadline"
             )
 
-        def stop(state: Any) -> bool:
-            return time.monotonic() >= connect_deadline - 0.002
+    @contextmanager
+    def link(self, deadline: float) -> Iterator[Link]:
+        """Hold the lock and an open link for one routine (or a whole 701 loop).
 
-        retrying = tenacity.Retrying(
-            retry=tenacity.retry_if_exception(_retryable),
-            stop=stop,
-            wait=wait,
-            sleep=self._sleep,
-            reraise=True,
-            before_sleep=lambda s: log.debug(
-                "connect to %s attempt %d failed (%s); retrying",
-                self.peer,
-                s.attempt_number,
-                s.outcome.exception() if s.outcome else None,
-            ),
-        )
+        The persistent link is reused when it is still healthy; a per-command link,
+        and any link after a failure, is closed on the way out.
+
+        Raises:
+            ReplyTimeout: the deadline passed while waiting for another routine.
+            ConnectError: no connection could be made (ConnectTimeout: in time).
+        """
+        self._acquire(deadline)
         try:
-            return retrying(attempt)
-        except OSError as exc:
-            if isinstance(exc, _DeadlinePassed):
-                # Time ran out between refused attempts: report the refusal, not a
-                # connect timeout (no attempt ever timed out).
-                exc = refused[0]
-            error = self._connect_error(exc, start)
-            raise error from error.__cause__
+            link = self._take_link(deadline)
+            try:
+                yield link
+            except BaseException:
+                link.close()
+                raise
+            if self.persistent:
+                self._link = link
+            else:
+                link.close()
+        finally:
+            self._lock.release()
 
-    def exchange(self, request: bytes, deadline: float) -> bytes:
-        """Send one request and return its reply record, before ``deadline``.
+    def _take_link(self, deadline: float) -> Link:
+        link, self._link = self._link, None
+        if link is not None:
+            if link.reusable():
+                return link
+            log.info("persistent connection to %s is stale; reconnecting", self.peer)
+            link.close()
+        return Link(self, self._connect(deadline))
+
+    def exchange(self, request: Request, deadline: float) -> Reply:
+        """Send one request and return its reply, before ``deadline``.
 
         In per-command mode the connection is opened and closed here. In persistent
         mode it is reused, replaced beforehand if the peer closed it, and dropped after
-        any failure (so the next call starts clean). A call waiting for another one
-        on this transport waits no longer than its own deadline.
+        any failure (so the next call starts clean).
 
         Raises:
             ReplyTimeout: the deadline passed (also while waiting for another call).
-            CommunicationError: connect, send or receive failed.
+            ConnectError: no connection could be made (nothing was sent).
+            CommunicationError: send or receive failed.
+            RemoteProtocolError: the reply breaks the protocol.
         """
-        if not self._lock.acquire(timeout=max(0.0, deadline - time.monotonic())):
-            raise ReplyTimeout(
-                f"{self.peer}: another call on this connection was still running at the deadline"
-            )
-        try:
-            if not self.persistent:
-                once = self.open_channel(deadline)
-                try:
-                    once.send(request, deadline)
-                    return once.receive(deadline)
-                finally:
-                    once.close()
-            channel = self._channel
-            if channel is not None and not channel.is_reusable():
-                log.info("persistent connection to %s is stale; reconnecting", self.peer)
-                channel.close()
-                channel = None
-            if channel is None:
-                channel = self._channel = self.open_channel(deadline)
-            try:
-                channel.send(request, deadline)
-                return channel.receive(deadline)
-            except BaseException:
-                channel.close()
-                self._channel = None
-                raise
-        finally:
-            self._lock.release()
+        with self.link(deadline) as link:
+            return link.exchange(request, deadline)
 
     def close(self) -> None:
         """Close a persistent connection if one is open; idempotent."""
         with self._lock:
-            if self._channel is not None:
-                self._channel.close()
-                self._channel = None
+            link, self._link = self._link, None
+            if link is not None:
+                link.close()

@@ -8,6 +8,10 @@ import threading
 import time
 from collections.abc import Callable
 
+from mmkuka._transport import Transport
+from mmkuka.protocol import default_codec
+from mmkuka.protocol._framing import PADDING
+
 
 class LineServer:
     """Answers each CR- or LF-terminated line with ``respond(line)``; records raw bytes.
@@ -95,3 +99,14 @@ def closed_by_peer(sock: socket.socket, timeout: float = 10.0) -> bool:
         except TimeoutError:
             return False
     return False
+
+
+def exchange_line(transport: Transport, line: bytes, deadline: float) -> bytes:
+    """Send one request line through ``transport``; return the reply record (stripped).
+
+    Transport tests speak in wire lines; the transport takes request events, so the
+    line is decoded (as a server would) and sent as it is.
+    """
+    record = line.rstrip(b"\r\n")
+    request = default_codec().decode_request(record, line)
+    return transport.exchange(request, deadline).raw.strip(PADDING)

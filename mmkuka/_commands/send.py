@@ -18,13 +18,20 @@ from typing import Any
 
 import attrs
 
-from mmkuka._client import check_seconds
+from mmkuka._checks import check_seconds
 from mmkuka._config import EkiConfig, load_config
-from mmkuka._errors import CommunicationError, ConfigError, InvalidArgument, MmkukaError
-from mmkuka._trace import ClientTracer, client_tracer, decode_record, show_bytes, tee_observer
-from mmkuka._transport import Channel, Transport
+from mmkuka._errors import (
+    ConfigError,
+    ConnectError,
+    InvalidArgument,
+    MmkukaError,
+    RemoteProtocolError,
+)
+from mmkuka._status import describe
+from mmkuka._trace import ClientTracer, client_tracer, decode_record, show_bytes
+from mmkuka._transport import Transport
 from mmkuka.protocol._framing import DEFAULT_EOS
-from mmkuka.protocol.codec import WireCodec
+from mmkuka.protocol.codec import Reply, WireCodec
 from mmkuka.protocol.profile import WireProfile, load_profile
 
 __all__ = ["EXIT_ERROR_STATUS", "EXIT_FAILED", "EXIT_OK", "register", "run"]
@@ -149,71 +156,22 @@ def _stdin_lines(stream: Iterable[bytes]) -> Iterator[bytes]:
             yield line
 
 
-class _Session:
-    """Sends lines one by one, per-command or on one persistent connection."""
-
-    def __init__(self, transport: Transport, persistent: bool) -> None:
-        self.transport = transport
-        self.persistent = persistent
-        self.channel: Channel | None = None
-
-    def exchange(self, data: bytes, deadline: float) -> bytes:
-        """Send ``data``; return the reply record.
-
-        Raises:
-            _ConnectFailed: no connection could be made.
-            CommunicationError: sent, but no (complete) reply.
-        """
-        channel, self.channel = self.channel, None
-        if channel is not None and not channel.is_reusable():
-            channel.close()  # the server closed it, or sent something unasked
-            channel = None
-        if channel is None:
-            try:
-                channel = self.transport.open_channel(deadline)
-            except CommunicationError as exc:
-                raise _ConnectFailed(str(exc)) from exc
-        kept = False
-        try:
-            channel.send(data, deadline)
-            record = channel.receive(deadline)
-            kept = self.persistent
-            return record
-        finally:
-            if kept:
-                self.channel = channel
-            else:
-                channel.close()
-
-    def close(self) -> None:
-        if self.channel is not None:
-            self.channel.close()
-            self.channel = None
+def _routine_of(codec: WireCodec, line: bytes) -> str | None:
+    """The routine whose code ``line`` starts with (its reply is decoded as that)."""
+    head = line.split(b",", 1)[0]
+    command = codec.profile.by_code.get(int(head)) if head.isdigit() and len(head) < 9 else None
+    return command.routine if command is not None else None
 
 
-class _ConnectFailed(Exception):
-    pass
-
-
-def _print_reply(codec: WireCodec, request: bytes, record: bytes) -> int:
-    """Print the decoded meaning of ``record``; return the line's exit status."""
-    routine: str | None = None
-    head = request.split(b",", 1)[0]
-    if head.isdigit():
-        command = codec.profile.by_code.get(int(head))
-        routine = command.routine if command is not None else None
-    decoded, error, _ = decode_record(codec, "reply", record, routine)
-    if decoded is None:
-        print(f"  ! not decodable: {error}", flush=True)
-        return EXIT_FAILED
-    verdict = "OK" if decoded["ok"] else "ERROR"
-    print(
-        f"  = {decoded['routine']}  status {decoded['status']} {verdict}: {decoded['description']}",
-        flush=True,
-    )
-    for name, value in decoded["outputs"].items():
-        print(f"      {name} = {value}", flush=True)
-    return EXIT_OK if decoded["ok"] else EXIT_ERROR_STATUS
+def _print_reply(reply: Reply) -> int:
+    """Print the decoded meaning of ``reply``; return the line's exit status."""
+    verdict = "OK" if reply.ok else "ERROR"
+    print(f"  = {reply.routine}  status {reply.status} {verdict}: {describe(reply.status)}",
+          flush=True)  # fmt: skip
+    if reply.ok:
+        for name, value in reply.outputs.items():
+            print(f"      {name} = {value}", flush=True)
+    return EXIT_OK if reply.ok else EXIT_ERROR_STATUS
 
 
 def run(args: argparse.Namespace) -> int:
@@ -248,26 +206,19 @@ def run(args: argparse.Namespace) -> int:
                 print(f"mmkuka send: line {number} {line!r} refused: {why}", file=sys.stderr)
                 return EXIT_FAILED
 
-    received = bytearray()
-
-    def capture(event: str, conn_id: int, peer: str, data: bytes) -> None:
-        if event == "rx":
-            received.extend(data)
-
     tracer: ClientTracer | None = None
     try:
         if args.trace:
-            tracer = client_tracer(args.trace, profile=profile, eos=server.eos,
-                                   limit=server.buffer_limit)  # fmt: skip
+            tracer = client_tracer(args.trace, profile=profile)
     except OSError as exc:
         print(f"mmkuka send: cannot open trace {args.trace}: {exc}", file=sys.stderr)
         return EXIT_FAILED
-    transport = Transport(
-        server.host, server.port, connect_timeout=min(server.connect_timeout_s, timeout),
-        eos=server.eos, buffer_limit=server.buffer_limit, observer=tee_observer(capture, tracer),
-    )  # fmt: skip
     codec = WireCodec(profile)
-    session = _Session(transport, args.persistent)
+    transport = Transport(
+        server.host, server.port, profile=codec,
+        connect_timeout=min(server.connect_timeout_s, timeout), eos=server.eos,
+        buffer_limit=server.buffer_limit, persistent=args.persistent, listener=tracer,
+    )  # fmt: skip
     worst, count = EXIT_OK, 0
     try:
         for line in lines:
@@ -282,23 +233,36 @@ def run(args: argparse.Namespace) -> int:
             decoded_request, request_error, _ = decode_record(codec, "request", line)
             if decoded_request is None:
                 print(f"  (note: the profile would not accept this request: {request_error})")
-            received.clear()
+            routine = _routine_of(codec, line)
             try:
-                record = session.exchange(data, time.monotonic() + timeout)
-            except _ConnectFailed as exc:
+                deadline = time.monotonic() + timeout
+                with transport.link(deadline) as link:
+                    reply = link.exchange_line(data, routine, deadline)
+            except ConnectError as exc:
                 print(f"  ! connection failed: {exc}; stopping", flush=True)
                 worst = EXIT_FAILED
                 break
+            except RemoteProtocolError as exc:
+                if exc.raw and not exc.partial:
+                    print(f"< {show_bytes(exc.raw)}", flush=True)
+                    print(f"  ! not decodable: {exc}", flush=True)
+                else:
+                    if exc.raw:
+                        print(f"< {show_bytes(exc.raw)}", flush=True)
+                    print(f"  ! no reply: {exc}", flush=True)
+                worst = EXIT_FAILED
+                continue
             except MmkukaError as exc:
-                if received:
-                    print(f"< {show_bytes(bytes(received))}", flush=True)
+                held = getattr(exc, "raw", b"")
+                if held:
+                    print(f"< {show_bytes(held)}", flush=True)
                 print(f"  ! no reply: {exc}", flush=True)
                 worst = EXIT_FAILED
                 continue
-            print(f"< {show_bytes(bytes(received) or record)}", flush=True)
-            worst = max(worst, _print_reply(codec, line, record))
+            print(f"< {show_bytes(reply.raw)}", flush=True)
+            worst = max(worst, _print_reply(reply))
     finally:
-        session.close()
+        transport.close()
         if tracer is not None:
             tracer.finish()
     if count == 0 and worst == EXIT_OK:

@@ -1,11 +1,23 @@
-"""The sans-IO protocol layer: wire profile, field rules, codec and framing.
+"""The sans-IO protocol layer: wire profile, codec and the connection object.
 
-Nothing here touches a socket: bytes in, values out, bytes out (h11 is the model).
+Nothing here touches a socket, a clock or a thread: bytes in, events out; events in,
+bytes out (h11 is the model). :class:`Connection` is the one place that frames and
+parses a connection's bytes; every front-end (the sync and async clients, the
+emulator, the tracer, the proxy's decoder) drives one.
 """
 
+from mmkuka._errors import RequestError
 from mmkuka.protocol._fields import Field, FieldValue, format_float
 from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer, parse_eos
-from mmkuka.protocol.codec import Reply, Request, RequestError, WireCodec, default_codec
+from mmkuka.protocol.codec import Reply, Request, WireCodec, default_codec
+from mmkuka.protocol.connection import (
+    NEED_DATA,
+    Connection,
+    ConnectionClosed,
+    Event,
+    Refusal,
+    Role,
+)
 from mmkuka.protocol.profile import (
     COMMANDS,
     DEFAULT_PROFILE,
@@ -20,14 +32,20 @@ __all__ = [
     "COMMANDS",
     "DEFAULT_EOS",
     "DEFAULT_PROFILE",
+    "NEED_DATA",
     "CommandProfile",
     "CommandSpec",
+    "Connection",
+    "ConnectionClosed",
+    "Event",
     "Field",
     "FieldValue",
     "LineBuffer",
+    "Refusal",
     "Reply",
     "Request",
     "RequestError",
+    "Role",
     "WireCodec",
     "WireProfile",
     "default_codec",

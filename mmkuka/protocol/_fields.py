@@ -13,7 +13,8 @@ import re
 
 import attrs
 
-from mmkuka._errors import InvalidArgument
+from mmkuka._checks import check_int, check_real
+from mmkuka._errors import FieldError, InvalidArgument
 
 __all__ = [
     "KRL_INT_MAX",
@@ -39,10 +40,6 @@ _ALNUM = re.compile(r"[A-Za-z0-9]*\Z")
 
 _MAX_INT_DIGITS = 30  # significant digits beyond any field's range
 _SHOW_MAX = 40
-
-
-class FieldError(ValueError):
-    """Raised by :meth:`Field.parse` for received text that breaks the rule."""
 
 
 def _show(text: str) -> str:
@@ -125,13 +122,8 @@ class IntField(Field):
     maximum: int = KRL_INT_MAX
 
     def validate(self, name: str, value: object) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise InvalidArgument(name, value, f"must be an int, {self.rule}")
-        # The plain int value: a subclass cannot steer the range check or the text.
-        number = int.__int__(value)
-        if not self.minimum <= number <= self.maximum:
-            raise InvalidArgument(name, value, self.rule)
-        return number
+        # check_int returns the plain int: a subclass cannot steer the range or the text.
+        return check_int(name, value, self.minimum, self.maximum, self.rule)
 
     def parse(self, text: str) -> int:
         if len(text) <= 9 and text.isdigit() and text.isascii():
@@ -198,16 +190,10 @@ class FloatField(Field):
     """A finite real number; written in fixed point (6 decimals by default)."""
 
     def validate(self, name: str, value: object) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InvalidArgument(name, value, f"must be a number, {self.rule}")
-        # Convert once (plain int/float value), so the number checked is the one sent.
         try:
-            number = float(int.__int__(value)) if isinstance(value, int) else float.__float__(value)
-        except OverflowError:  # an int beyond float range
-            number = math.inf
-        if not math.isfinite(number):
-            raise InvalidArgument(name, value, self.rule)
-        return number
+            return check_real(name, value)  # converted once: the number checked is the one sent
+        except InvalidArgument:
+            raise InvalidArgument(name, value, f"must be a number, {self.rule}") from None
 
     def parse(self, text: str) -> float:
         if not _FLOAT_TEXT.match(text):

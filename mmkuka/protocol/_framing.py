@@ -11,13 +11,21 @@ from __future__ import annotations
 import re
 from collections.abc import Iterator, Sequence
 
-from mmkuka._errors import ProtocolError
+from mmkuka._errors import RemoteProtocolError
 
-__all__ = ["DEFAULT_EOS", "EOS_MAX_ALTERNATIVES", "EOS_MAX_CODES", "LineBuffer", "parse_eos"]
+__all__ = [
+    "DEFAULT_EOS",
+    "EOS_MAX_ALTERNATIVES",
+    "EOS_MAX_CODES",
+    "PADDING",
+    "LineBuffer",
+    "parse_eos",
+]
 
 DEFAULT_EOS: tuple[bytes, ...] = (b"\r\n", b"\r", b"\n")
 # EKI 3.x can pad records with NULs; surrounding whitespace is not part of a record.
-_PADDING = b" \t\r\n\x00"
+PADDING = b" \t\r\n\x00"
+_PADDING = PADDING
 
 
 EOS_MAX_ALTERNATIVES = 32
@@ -97,18 +105,20 @@ def _prepared_eos(eos: Sequence[bytes]) -> tuple[tuple[bytes, ...], int]:
 
 
 class LineBuffer:
-    """Accumulates received bytes and yields complete, stripped records.
+    """Accumulates received bytes and yields complete records with their raw bytes.
 
     Empty records (only whitespace/NUL between two end strings, as when a CR LF
-    arrives split and CR alone is an alternative) are skipped, never yielded.
+    arrives split and CR alone is an alternative) are skipped, never yielded: their
+    bytes lead the next record's raw bytes, so the raw parts of all records
+    concatenated give back the stream.
 
     Args:
         eos: the end-string alternatives; at one position the longest wins.
         limit: most bytes held without a complete record; more raises
-            :class:`~mmkuka._errors.ProtocolError`.
+            :class:`~mmkuka.RemoteProtocolError`.
     """
 
-    __slots__ = ("_buf", "_eof", "_eos", "_limit", "_max_eos", "_scan")
+    __slots__ = ("_buf", "_eof", "_eos", "_lead", "_limit", "_max_eos", "_scan")
 
     def __init__(self, eos: Sequence[bytes] = DEFAULT_EOS, limit: int = 65534) -> None:
         # One buffer per connection: the end strings are prepared once per distinct set.
@@ -118,6 +128,9 @@ class LineBuffer:
         self._limit = limit
         self._buf = bytearray()
         self._scan = 0
+        # Bytes of skipped blank records: they lead the next record's raw bytes. Capped
+        # at the limit (an endless run of bare end strings is not a record).
+        self._lead = b""
         self._eof = False
 
     @property
@@ -125,57 +138,91 @@ class LineBuffer:
         """Bytes held that are not yet part of a returned record."""
         return len(self._buf)
 
+    @property
+    def eof(self) -> bool:
+        """True once :meth:`feed_eof` was called."""
+        return self._eof
+
     def feed(self, data: bytes) -> None:
         """Add received bytes.
 
         Raises:
-            ProtocolError: more than ``limit`` bytes held without a record end.
+            RemoteProtocolError: more than ``limit`` bytes held without a record end
+                (``raw``: the bytes held, which are dropped).
         """
         if self._eof:
-            raise ProtocolError("data fed after end of stream")
+            raise RemoteProtocolError(
+                "data received after end of stream", raw=bytes(data), partial=True
+            )
         self._buf += data
         if len(self._buf) > self._limit and self._find() is None:
-            raise ProtocolError(
+            self._overflow(
                 f"{len(self._buf)} bytes received without a record end "
                 f"(BUFFSIZE limit {self._limit})"
             )
+
+    def _overflow(self, message: str) -> None:
+        raw = self._lead + bytes(self._buf)
+        self.clear()
+        raise RemoteProtocolError(message, raw=raw, partial=True)
 
     def feed_eof(self) -> None:
         """Note that the peer closed its side.
 
         Raises:
-            ProtocolError: the stream ended in the middle of a record.
+            RemoteProtocolError: the stream ended in the middle of a record (``raw``:
+                the unterminated bytes, which are dropped).
         """
         self._eof = True
         if self._find() is None and self._buf.strip(_PADDING):
-            raise ProtocolError(
-                f"connection closed in the middle of a record ({len(self._buf)} bytes unterminated)"
+            raw = self._lead + bytes(self._buf)
+            self.clear()
+            raise RemoteProtocolError(
+                f"connection closed in the middle of a record ({len(raw)} bytes unterminated)",
+                raw=raw,
+                partial=True,
             )
 
     def next_record(self) -> bytes | None:
-        """Return the next complete record, or ``None`` when more data is needed."""
-        if not self._buf:  # the usual case before a reply arrives: nothing to scan
+        """Return the next complete record (stripped), or ``None`` when more data is needed."""
+        found = self.next_raw_record()
+        return None if found is None else found[1]
+
+    def next_raw_record(self) -> tuple[bytes, bytes] | None:
+        """Return ``(raw, record)`` for the next complete record, or ``None``.
+
+        ``raw`` is every byte consumed for it: skipped blank records before it, the
+        record and its end string; ``record`` is stripped of padding.
+
+        Raises:
+            RemoteProtocolError: a record (or a tail without an end) over the limit.
+        """
+        buf = self._buf
+        if not buf:  # the usual case before a reply arrives: nothing to scan
             return None
         while True:
-            found = self._find()
+            found = self._find_from(self._scan)
             if found is None:
-                if len(self._buf) > self._limit:
+                self._scan = max(0, len(buf) - self._max_eos + 1)
+                if len(buf) > self._limit:
                     # A tail left after earlier records is held to the same limit.
-                    raise ProtocolError(
-                        f"{len(self._buf)} bytes received without a record end "
+                    self._overflow(
+                        f"{len(buf)} bytes received without a record end "
                         f"(BUFFSIZE limit {self._limit})"
                     )
                 return None
             pos, size = found
             if pos > self._limit:
-                raise ProtocolError(
-                    f"record of {pos} bytes exceeds the BUFFSIZE limit {self._limit}"
-                )
-            record = bytes(self._buf[:pos]).strip(_PADDING)
-            del self._buf[: pos + size]
+                self._overflow(f"record of {pos} bytes exceeds the BUFFSIZE limit {self._limit}")
+            end = pos + size
+            record = bytes(buf[:pos]).strip(_PADDING)
+            raw = self._lead + bytes(buf[:end]) if self._lead else bytes(buf[:end])
+            del buf[:end]
             self._scan = 0
             if record:
-                return record
+                self._lead = b""
+                return raw, record
+            self._lead = raw[-self._limit :]
 
     def has_record(self) -> bool:
         """True if a complete, non-empty record is held (KUKA's receive flag)."""
@@ -193,6 +240,17 @@ class LineBuffer:
         """Drop everything held."""
         self._buf.clear()
         self._scan = 0
+        self._lead = b""
+
+    def held(self) -> bytes:
+        """A copy of everything held (blank records before it included)."""
+        return self._lead + bytes(self._buf)
+
+    def take_rest(self) -> bytes:
+        """Remove and return everything held (for a trace of an unfinished record)."""
+        rest = self._lead + bytes(self._buf)
+        self.clear()
+        return rest
 
     def records(self) -> Iterator[bytes]:
         """Yield every complete record held now."""

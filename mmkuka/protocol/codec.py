@@ -4,9 +4,13 @@ A :class:`WireCodec` is built once per :class:`~mmkuka.protocol.profile.WireProf
 and serves both sides: the client encodes requests and decodes replies, the emulator
 decodes requests and encodes replies. Failures are split by blame, as in h11:
 
-* :class:`~mmkuka._errors.InvalidArgument` — our caller asked for something illegal;
-* :class:`~mmkuka._errors.ProtocolError` — the server's reply breaks the protocol;
-* :class:`RequestError` — a client's request breaks it (the emulator answers it).
+* :class:`~mmkuka.InvalidArgument` — our caller asked for something illegal;
+* :class:`~mmkuka.RemoteProtocolError` — the server's reply breaks the protocol;
+* :class:`~mmkuka.RequestError` — a client's request breaks it (a server answers it
+  ``<echo>,8002``).
+
+The codec works on single records; :class:`~mmkuka.protocol.Connection` frames the
+byte stream and keeps the state of one connection.
 """
 
 from __future__ import annotations
@@ -16,21 +20,39 @@ from types import MappingProxyType
 
 import attrs
 
-from mmkuka._errors import InvalidArgument, LocalProtocolError, ProtocolError
+from mmkuka._errors import (
+    FieldError,
+    InvalidArgument,
+    LocalProtocolError,
+    RemoteProtocolError,
+    RequestError,
+)
 from mmkuka._status import Status
-from mmkuka.protocol._fields import KRL_INT, Field, FieldError, FieldValue
+from mmkuka.protocol._fields import KRL_INT, Field, FieldValue
 from mmkuka.protocol.profile import DEFAULT_PROFILE, CommandProfile, WireProfile
 
 __all__ = ["Reply", "Request", "RequestError", "WireCodec", "default_codec"]
 
+_COMMUNICATION_ERROR = int(Status.COMMUNICATION_ERROR)
+
 
 @attrs.frozen
 class Request:
-    """A decoded request line: the routine and its arguments by KRL parameter name."""
+    """A request: the routine and its arguments by KRL parameter name.
+
+    Attributes:
+        routine: the KRL routine.
+        code: its command code.
+        args: every parameter of the routine by name (those not on the wire at their
+            default).
+        raw: the bytes as received or sent, terminator (and any padding before it)
+            included; empty for a request built to be sent.
+    """
 
     routine: str
     code: int
     args: Mapping[str, FieldValue]
+    raw: bytes = attrs.field(default=b"", eq=False, repr=False)
 
 
 @attrs.frozen
@@ -43,6 +65,8 @@ class Reply:
         status: the status code as received.
         outputs: every output of the command by name; all zero unless ``ok``.
         ok: ``status`` is the command's success code.
+        raw: the bytes as received or sent, terminator (and any padding before it)
+            included.
     """
 
     routine: str
@@ -50,32 +74,14 @@ class Reply:
     status: int
     outputs: Mapping[str, FieldValue]
     ok: bool
-
-
-class RequestError(Exception):
-    """A received request breaks the protocol; the server answers ``echo,status``.
-
-    Attributes:
-        echo: the command code to echo (the request's first field when it is a
-            decimal integer, else ``"0"``).
-        status: the status to answer with (8002: invalid parameter).
-        reason: why, for logs.
-        routine: the routine if the command code was recognised.
-    """
-
-    def __init__(self, echo: str, reason: str, routine: str | None = None) -> None:
-        self.echo = echo
-        self.status = int(Status.INVALID_PARAMETER)
-        self.reason = reason
-        self.routine = routine
-        super().__init__(f"request {echo}: {reason}")
+    raw: bytes = attrs.field(default=b"", eq=False, repr=False)
 
 
 def _text(record: bytes, what: str) -> str:
     try:
         return record.decode("ascii")
     except UnicodeDecodeError as exc:
-        raise ProtocolError(f"{what} {record[:80]!r} is not ASCII") from exc
+        raise RemoteProtocolError(f"{what} {record[:80]!r} is not ASCII", raw=record) from exc
 
 
 @attrs.frozen
@@ -119,6 +125,7 @@ class WireCodec:
             )
             self._plans[routine] = plan
             self._by_code[str(command.code)] = plan
+        self._success_codes = {c.success: c.routine for c in profile.commands.values()}
 
     def _plan(self, routine: str) -> _Plan:
         try:
@@ -161,71 +168,116 @@ class WireCodec:
 
     def encode_request(self, routine: str, args: Mapping[str, object]) -> bytes:
         """Validate ``args`` and return the complete request line, terminator included."""
+        return self.request(routine, args).raw
+
+    def request(self, routine: str, args: Mapping[str, object]) -> Request:
+        """Validate ``args`` and return the :class:`Request` with its wire bytes in ``raw``.
+
+        Raises:
+            InvalidArgument: a value breaks its rule, or a sent field is missing.
+            LocalProtocolError: an unknown routine or parameter name.
+        """
         checked = self.validate(routine, args)
         plan = self._plans[routine]
         body = plan.prefix + ",".join([fl.format(checked[n]) for n, fl in plan.request])
         if not plan.request:
             body = body[:-1]
-        return body.encode("ascii") + self.profile.request_terminator
+        raw = body.encode("ascii") + self.profile.request_terminator
+        return Request(routine, plan.command.code, MappingProxyType(checked), raw)
 
-    def decode_reply(self, record: bytes, routine: str | None = None) -> Reply:
+    def decode_reply(self, record: bytes, routine: str | None = None, raw: bytes = b"") -> Reply:
         """Decode one reply record (terminator already removed).
 
         Args:
             record: the reply line.
             routine: the routine that was asked; ``None`` looks it up by the code
                 (for traces and the proxy, which did not send the request).
+            raw: the record's bytes as received, kept on the :class:`Reply`.
 
         Raises:
-            ProtocolError: wrong echoed code, non-integer status, or a success reply
-                whose outputs do not match the profile.
+            RemoteProtocolError: wrong echoed code, non-integer status, a status that
+                never travels on the wire (-99) or that is another command's success
+                code, or a success reply whose outputs do not match the profile.
         """
         try:
             fields = record.decode("ascii").split(",")
         except UnicodeDecodeError:
-            fields = _text(record, "reply").split(",")  # raises the ProtocolError
+            fields = _text(record, "reply").split(",")  # raises the RemoteProtocolError
         if routine is None:
             plan = self._by_code.get(fields[0])
             if plan is None:
-                raise ProtocolError(f"reply {record[:80]!r}: unknown command code {fields[0]!r}")
+                raise RemoteProtocolError(
+                    f"reply {record[:80]!r}: unknown command code {fields[0][:20]!r}", raw=record
+                )
         else:
             plan = self._plan(routine)
             if fields[0] != plan.code_text:
-                raise ProtocolError(
+                raise RemoteProtocolError(
                     f"reply {record[:80]!r} echoes command {fields[0][:20]!r}, "
-                    f"expected {plan.command.code} ({plan.command.routine})"
+                    f"expected {plan.command.code} ({plan.command.routine})",
+                    raw=record,
                 )
         command = plan.command
         if len(fields) < 2:
-            raise ProtocolError(f"reply {record[:80]!r} has no status field")
+            raise RemoteProtocolError(f"reply {record[:80]!r} has no status field", raw=record)
         try:
             status = KRL_INT.parse(fields[1])
         except FieldError as exc:
-            raise ProtocolError(f"reply {record[:80]!r}: status {exc}") from None
+            raise RemoteProtocolError(f"reply {record[:80]!r}: status {exc}", raw=record) from None
         if status != command.success:
+            self._check_error_status(record, command, status)
             # On an error status the outputs may be missing; the KRL routine gives 0.
-            return Reply(command.routine, command.code, status, plan.zero_outputs, False)
+            return Reply(command.routine, command.code, status, plan.zero_outputs, False, raw)
         values = fields[2:]
         if len(values) != len(plan.reply):
             expected = ", ".join(n for n, _ in plan.reply) or "none"
-            raise ProtocolError(
+            raise RemoteProtocolError(
                 f"reply {record[:80]!r}: success reply carries {len(values)} output field(s), "
-                f"the profile expects {len(plan.reply)} ({expected})"
+                f"the profile expects {len(plan.reply)} ({expected})",
+                raw=record,
             )
         if not values:  # nothing to parse: the shared read-only zero outputs will do
-            return Reply(command.routine, command.code, status, plan.zero_outputs, True)
+            return Reply(command.routine, command.code, status, plan.zero_outputs, True, raw)
         outputs = dict(plan.zero_outputs)
         for (name, fl), text in zip(plan.reply, values, strict=True):
             try:
                 outputs[name] = fl.parse(text)
             except FieldError as exc:
-                raise ProtocolError(f"reply {record[:80]!r}: output {name}: {exc}") from None
-        return Reply(command.routine, command.code, status, MappingProxyType(outputs), True)
+                raise RemoteProtocolError(
+                    f"reply {record[:80]!r}: output {name}: {exc}", raw=record
+                ) from None
+        return Reply(command.routine, command.code, status, MappingProxyType(outputs), True, raw)
+
+    def _check_error_status(self, record: bytes, command: CommandProfile, status: int) -> None:
+        """Refuse statuses no server sends for this command.
+
+        -99 is produced on the robot side only: a server sending it is broken, and
+        passing it through would blur "the server said -99" with "we could not talk".
+        Another command's success code (803 answered 8100) means the server answered
+        something else than what was asked. Any other code is passed through as the
+        server's error status (a newer server may have codes this version does not).
+        """
+        if status == _COMMUNICATION_ERROR:
+            raise RemoteProtocolError(
+                f"reply {record[:80]!r}: status -99 is robot-side only and never sent by a server",
+                raw=record,
+            )
+        other = self._success_codes.get(status)
+        if other is not None:
+            raise RemoteProtocolError(
+                f"reply {record[:80]!r} to {command.routine} carries {status}, the success "
+                f"code of {other}, not of {command.routine} ({command.success})",
+                raw=record,
+            )
 
     # -- server side --------------------------------------------------------------
 
-    def decode_request(self, record: bytes) -> Request:
+    def decode_request(self, record: bytes, raw: bytes = b"") -> Request:
         """Decode one request record for the server.
+
+        Args:
+            record: the request line, terminator and padding removed.
+            raw: the record's bytes as received, kept on the :class:`Request`.
 
         Raises:
             RequestError: unknown command code, wrong field count or a field that
@@ -234,13 +286,13 @@ class WireCodec:
         try:
             text = record.decode("ascii")
         except UnicodeDecodeError:
-            raise RequestError("0", "request is not ASCII") from None
+            raise RequestError("0", "request is not ASCII", raw=raw or record) from None
         fields = text.split(",")
         head = fields[0]
         echo = head if head.isdigit() and len(head) <= 9 else "0"
         plan = self._by_code.get(head)
         if plan is None:
-            raise RequestError(echo, f"unknown command code {head[:20]!r}")
+            raise RequestError(echo, f"unknown command code {head[:20]!r}", raw=raw or record)
         command = plan.command
         values = fields[1:]
         if len(values) != len(plan.request):
@@ -249,14 +301,17 @@ class WireCodec:
                 f"{len(values)} field(s) after the code, "
                 f"{command.routine} takes {len(plan.request)}",
                 command.routine,
+                raw=raw or record,
             )
         args = dict(plan.default_args)
         for (name, fl), value in zip(plan.request, values, strict=True):
             try:
                 args[name] = fl.parse(value)
             except FieldError as exc:
-                raise RequestError(echo, f"{name}: {exc}", command.routine) from None
-        return Request(command.routine, command.code, MappingProxyType(args))
+                raise RequestError(
+                    echo, f"{name}: {exc}", command.routine, raw=raw or record
+                ) from None
+        return Request(command.routine, command.code, MappingProxyType(args), raw)
 
     def encode_reply(
         self, routine: str, status: int, outputs: Mapping[str, FieldValue] | None = None

@@ -17,7 +17,7 @@ from typing import Any
 
 import attrs
 
-from mmkuka._errors import ConfigError
+from mmkuka._errors import ConfigError, LocalProtocolError
 from mmkuka._toml import read_toml
 from mmkuka.protocol import _fields as f
 
@@ -48,6 +48,21 @@ class CommandSpec:
     routine: str
     params: Mapping[str, f.Field]
     outputs: Mapping[str, f.Field]
+
+    def bind(self, values: tuple[object, ...]) -> dict[str, object]:
+        """The IN parameters by name, from values given in the routine's order.
+
+        Every front-end (the KRL routines, the Client, the KRL program runner) names
+        arguments this one way, so no argument list is spelled twice.
+
+        Raises:
+            LocalProtocolError: more values than the routine has parameters.
+        """
+        if len(values) > len(self.params):
+            raise LocalProtocolError(
+                f"{self.routine} takes {len(self.params)} arguments, {len(values)} given"
+            )
+        return dict(zip(self.params, values, strict=False))  # trailing ones keep defaults
 
 
 def _spec(routine: str, params: dict[str, f.Field], outputs: dict[str, f.Field]) -> CommandSpec:
@@ -219,12 +234,18 @@ _DEFAULT_CODES = {
 }
 
 
+_OPT_IN: Mapping[str, tuple[str, ...]] = {"MM_Calib": ("E1",)}
+
+
 def _default_profile() -> WireProfile:
     commands = {}
     for routine, spec in COMMANDS.items():
         code, success = _DEFAULT_CODES[routine]
-        reply = tuple(spec.outputs)  # every output the spec has, in spec order
-        commands[routine] = CommandProfile(routine, code, success, tuple(spec.params), reply)
+        # Every field the spec has, in spec order, except what is opt-in: E1 on 701
+        # (no source shows it on the wire; list it in the profile to send it).
+        request = tuple(n for n in spec.params if n not in _OPT_IN.get(routine, ()))
+        reply = tuple(spec.outputs)
+        commands[routine] = CommandProfile(routine, code, success, request, reply)
     return WireProfile(b"\r\n", b"\r\n", MappingProxyType(commands))
 
 

@@ -48,7 +48,7 @@ from mmkuka.emulator._calibration import (
     CalibrationDriver,
     CalibrationSettings,
 )
-from mmkuka.protocol import RequestError, default_codec, profile_from_mapping
+from mmkuka.protocol import DEFAULT_PROFILE, RequestError, default_codec, profile_from_mapping
 
 HOST = "127.0.0.1"
 _CONFIG = load_config(bundled_config_path())
@@ -259,9 +259,9 @@ def test_exact_request_lines_and_end_pose(serve: Callable[[Handler], Loopback]) 
     assert session.MM_Calib(2, 1, 0, 0, robot=robot) == 7101
     assert session.last_error is None
     assert server.lines == [
-        f"701,0,{NEUTRAL_WIRE},0.000000\r\n".encode(),
-        f"701,1,{P1_WIRE},0.000000\r\n".encode(),
-        f"701,1,{P2_WIRE},0.000000\r\n".encode(),
+        f"701,0,{NEUTRAL_WIRE}\r\n".encode(),  # 14 fields: state, X..C, A1..A6
+        f"701,1,{P1_WIRE}\r\n".encode(),
+        f"701,1,{P2_WIRE}\r\n".encode(),
     ]
     assert server.connections == 1  # one connection for the whole loop
     # The robot still moved to the end pose, then stopped without another request.
@@ -292,16 +292,27 @@ def test_move_type_and_pos_jps_choose_the_target(
     assert all(isinstance(m.target, Pose if pos_jps == 1 else Joints) for m in robot.trajectory)
 
 
-def test_ext_is_the_e1_field_and_none_asks_the_robot(
+def test_ext_is_held_by_the_robot_and_sent_only_when_the_profile_lists_e1(
     serve: Callable[[Handler], Loopback],
 ) -> None:
     server = serve(scripted(reply(P1), reply(END, done=1)))
-    assert session_for(server.port).MM_Calib(2, 1, 0, -12.5) == 7101
-    assert all(line.endswith(b",-12.500000\r\n") for line in server.lines)
-    server2 = serve(scripted(reply(END, done=1)))
-    with client_for(server2.port) as client:
+    robot = SimulatedRobot()
+    assert session_for(server.port).MM_Calib(2, 1, 0, -12.5, robot=robot) == 7101
+    assert all(line.count(b",") == 13 for line in server.lines)  # Ext is not on the wire
+    assert [m.e1 for m in robot.trajectory] == [-12.5, -12.5]  # held during every move
+    assert {m.point.e1 for m in robot.trajectory} == {-12.5}
+    # A profile whose 701 request lists E1 sends it as the 15th field ...
+    with_e1 = profile_from_mapping(
+        {"commands": {"MM_Calib": {"request": [*DEFAULT_PROFILE["MM_Calib"].request, "E1"]}}}
+    )
+    server2 = serve(scripted(reply(P1), reply(END, done=1)))
+    assert session_for(server2.port, profile=with_e1).MM_Calib(2, 1, 0, -12.5) == 7101
+    assert all(line.endswith(b",-12.500000\r\n") for line in server2.lines)
+    # ... and Ext None (Client.calibrate) asks the robot.
+    server3 = serve(scripted(reply(END, done=1)))
+    with Client(_CONFIG, host=HOST, port=server3.port, timeout=2.0, profile=with_e1) as client:
         client.calibrate(2, 1, 0, robot=SimulatedRobot(e1=250), sleep=lambda s: None)
-    assert server2.lines[0].endswith(b",250.000000\r\n")
+    assert server3.lines[0].endswith(b",250.000000\r\n")
 
 
 def test_state_2_when_the_robot_cannot_reach_a_point(
@@ -311,8 +322,8 @@ def test_state_2_when_the_robot_cannot_reach_a_point(
     robot = SimulatedRobot(workspace=Workspace(x=(795.0, 1000.0)))  # P2 is at X 790.5
     session = session_for(server.port)
     assert session.MM_Calib(1, 1, 0, 0, robot=robot) == 7101
-    assert server.lines[1] == f"701,2,{NEUTRAL_WIRE},0.000000\r\n".encode()  # still at start
-    assert server.lines[2] == f"701,1,{P1_WIRE},0.000000\r\n".encode()
+    assert server.lines[1] == f"701,2,{NEUTRAL_WIRE}\r\n".encode()  # still at start
+    assert server.lines[2] == f"701,1,{P1_WIRE}\r\n".encode()
     result = session.last_calibration
     assert result is not None and (result.reached, result.failed) == (1, 1)
 

@@ -67,7 +67,8 @@ def test_pos_jps_2_lin_with_a_real_short_wait(emulator: Emulator) -> None:
     assert time.monotonic() - started >= 0.12  # 12 waits of 10 ms
     points = default_calibration_settings().points
     assert [m.target for m in robot.trajectory[:-1]] == [p.joints for p in points]
-    assert {r.e1 for r in emulator.calibration.reported} == {-30.0}
+    assert {m.e1 for m in robot.trajectory} == {-30.0}  # Ext: held by the robot
+    assert {r.e1 for r in emulator.calibration.reported} == {0.0}  # and not on the wire
 
 
 def test_unreachable_points_state_2_then_7004_from_a_cell_file() -> None:
@@ -98,7 +99,7 @@ def _exchange(emu: Emulator, lines: list[bytes]) -> list[bytes]:
     return replies
 
 
-ZEROS = ",".join(["0"] * 13).encode()
+ZEROS = ",".join(["0"] * 12).encode()  # X..C, A1..A6 (the 14-field default)
 
 
 def test_emulator_answers_7001_to_malformed_or_out_of_order_lines(emulator: Emulator) -> None:

@@ -28,7 +28,6 @@ from mmkuka import (
     ReplyTimeout,
     StartMeasureResult,
     Status,
-    StatusResult,
 )
 from mmkuka._config import EkiConfig, bundled_config_path
 
@@ -41,7 +40,7 @@ def test_client_from_the_xml_path_with_host_and_port_overrides(make_server: Make
     with Client(bundled_config_path(), host=HOST, port=server.port) as client:
         assert client.config.ip == HOST and client.config.port == server.port
         assert client.timeout == 5.0  # TIMEOUT Receive="5000" ms
-        assert client.switch_project(1, 1) == StatusResult(8105)
+        assert client.switch_project(1, 1) is None
     assert "per-command" in repr(client)
 
 
@@ -57,16 +56,16 @@ def test_every_method_sends_the_exact_line_and_returns_typed_results(
         reply(b"805,8104\r\n"),
     )
     with Client(config_for(server.port), timeout=2) as client:
-        assert client.switch_project(1, 1) == StatusResult(8105)
+        assert client.switch_project(1, 1) is None
         assert client.start_measure(1, "zcl", "ABC", 2, [10, 20, 30, 40, 50, 60, 70, 80]) == (
             StartMeasureResult(continuous_mode=1, status=8100)
         )
-        assert client.measure_feature(1, 1) == StatusResult(8101)
+        assert client.measure_feature(1, 1) is None
         end = client.end_measure(1)
         assert end == EndMeasureResult(judge=0, failed_count=(1, 2, 3), status=8102)
         assert not end.ok
-        assert client.set_piece_info(1, "ert") == StatusResult(8103)
-        assert client.view_piece_data(1, "ert") == StatusResult(8104)
+        assert client.set_piece_info(1, "ert") is None
+        assert client.view_piece_data(1, "ert") is None
     server.stop()
     assert [bytes(log.received) for log in server.logs] == [
         b"800,1,1\r\n",
@@ -201,7 +200,7 @@ def test_persistent_client_and_idempotent_close(
     client = Client(config_for(server.port), timeout=2, persistent=True)
     assert "persistent" in repr(client)
     for _ in range(3):
-        assert client.measure_feature(1, 5).status == 8101
+        assert client.measure_feature(1, 5) is None
     assert client.flags[20]  # the connection stays open between calls
     client.close()
     client.close()
@@ -275,4 +274,4 @@ def test_reply_before_request_is_still_one_reply(
     # A server that answers early: the client reads one record and is done.
     server = make_server([Send(b"804,8103\r\n"), ReadLine()])
     with Client(config_for(server.port), timeout=2) as client:
-        assert client.set_piece_info(1, "x").status == 8103
+        assert client.set_piece_info(1, "x") is None

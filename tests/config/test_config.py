@@ -93,7 +93,7 @@ def check_bundled(cfg: EkiConfig) -> None:
     assert cfg.buffsize_limit == 65534
     assert cfg.connect_timeout_s == 2.0
     assert cfg.receive_timeout_s == 5.0
-    assert cfg.messages == Messages(display="disabled", logging="error")
+    assert cfg.messages == Messages(display="enable", logging="warning")  # the vendor's file
     assert cfg.receive == ReceiveElement(
         tag="Buffer", type="STREAM", set_flag=30, eos=(b"\r\n", b"\r", b"\n"), size=None
     )

@@ -24,7 +24,10 @@ from mmkuka._config import MAX_CONFIG_BYTES, load_config, parse_config
 from mmkuka._errors import ConfigError
 
 REPO_FILE = Path(__file__).resolve().parents[2] / "XML_Kuka_MSR.xml"
-VALID = REPO_FILE.read_bytes()
+# The vendor's file plus an empty <SEND/> (valid EthernetKRL): the hostile variants
+# below are made by replacing that element.
+VALID = REPO_FILE.read_bytes().replace(b"</ETHERNETKRL>", b"  <SEND/>\n</ETHERNETKRL>")
+assert VALID.count(b"<SEND/>") == 1
 SECRET = "TOP-SECRET-7c1f2e9a-do-not-leak"
 
 

@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable
 
 import pytest
+from netutil import exchange_line
 from scripted_server import ScriptedServer, reply
 
 import mmkuka
@@ -42,7 +43,7 @@ def test_transport_turns_an_unencodable_host_into_communication_error() -> None:
     # Transport is usable without a config; the resolver's UnicodeError must not escape.
     transport = Transport("a" * 64 + ".example", 4000, connect_timeout=0.2)
     with pytest.raises(mmkuka.CommunicationError, match="bad host name"):
-        transport.exchange(b"802,1,1\r\n", time.monotonic() + 0.5)
+        exchange_line(transport, b"802,1,1\r\n", time.monotonic() + 0.5)
 
 
 def test_connect_timeout_zero_means_bounded_by_time_out_only(

@@ -575,7 +575,7 @@ def _floats(line: bytes) -> list[float]:
 
 def test_701_loop_on_one_connection(emu: Emulator) -> None:
     points = emu.calibration.settings.points
-    pose = b"0,0,0,0,0,0,0,0,0,0,0,0,0"
+    pose = b"0,0,0,0,0,0,0,0,0,0,0,0"  # X..C, A1..A6: the 14-field default
     with socket.create_connection((HOST, emu.port), timeout=5) as sock:
         stream = sock.makefile("rb")
         sock.sendall(b"701,0," + pose + b"\r\n")
@@ -583,7 +583,7 @@ def test_701_loop_on_one_connection(emu: Emulator) -> None:
         for _ in range(len(points) + 2):  # bounded: done 1 after the last point
             if replies[-1].split(b",")[2] == b"1":
                 break
-            sock.sendall(b"701,1," + b",".join(replies[-1].strip().split(b",")[3:]) + b",0\r\n")
+            sock.sendall(b"701,1," + b",".join(replies[-1].strip().split(b",")[3:]) + b"\r\n")
             replies.append(stream.readline())
         stream.close()
     # The first reply is what a fresh driver of the same settings answers.
@@ -599,12 +599,13 @@ def test_701_loop_on_one_connection(emu: Emulator) -> None:
 
 def test_701_that_does_not_decode_is_7001(emu: Emulator) -> None:
     assert one(emu.port, b"701,x\r\n") == b"701,7001\r\n"
-    assert one(emu.port, b"701,3," + b"0," * 12 + b"0\r\n") == b"701,7001\r\n"
-    assert one(emu.port, b"701,0," + b"a," * 12 + b"0\r\n") == b"701,7001\r\n"
+    assert one(emu.port, b"701,3," + b"0," * 11 + b"0\r\n") == b"701,7001\r\n"
+    assert one(emu.port, b"701,0," + b"a," * 11 + b"0\r\n") == b"701,7001\r\n"
+    assert one(emu.port, b"701,0," + b"0," * 12 + b"0\r\n") == b"701,7001\r\n"  # 15 fields
 
 
 def test_701_state_1_without_a_run_is_7001(emu: Emulator) -> None:
-    assert one(emu.port, b"701,1," + b"0," * 12 + b"0\r\n") == b"701,7001\r\n"
+    assert one(emu.port, b"701,1," + b"0," * 11 + b"0\r\n") == b"701,7001\r\n"
 
 
 def test_cell_calibration_table_is_used() -> None:

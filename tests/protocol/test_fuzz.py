@@ -302,11 +302,17 @@ def test_request_round_trip_every_valid_argument_set(data: st.DataObject) -> Non
     line = codec.encode_request(routine, args)
     assert line.endswith(b"\r\n") and line.count(b"\r") == 1 and line.count(b"\n") == 1
     assert line.isascii() and b"\x00" not in line
-    assert line.count(b",") == len(COMMANDS[routine].params)  # one field per slot
+    on_wire = DEFAULT_PROFILE[routine].request
+    assert line.count(b",") == len(on_wire)  # one field per slot the profile sends
     request = codec.decode_request(line[:-2])
     assert request.routine == routine
     spec = COMMANDS[routine]
-    assert dict(request.args) == {n: wire_value(spec.params[n], v) for n, v in args.items()}
+    assert {n: request.args[n] for n in on_wire} == {
+        n: wire_value(spec.params[n], v) for n, v in args.items() if n in on_wire
+    }
+
+
+NOT_ERRORS = frozenset({-99, *(c.success for c in DEFAULT_PROFILE.commands.values())})
 
 
 @given(st.data())
@@ -319,7 +325,9 @@ def test_reply_round_trip(data: st.DataObject) -> None:
     status = (
         command.success
         if ok
-        else data.draw(st.integers(-(2**31), 2**31 - 1).filter(lambda s: s != command.success))
+        # -99 and other commands' success codes are refused as protocol errors (tested
+        # in test_protocol); any other code is the server's error status, passed through.
+        else data.draw(st.integers(-(2**31), 2**31 - 1).filter(lambda s: s not in NOT_ERRORS))
     )
     outputs = {n: data.draw(valid_value(fl)) for n, fl in spec.outputs.items()}
     wire = codec.encode_reply(routine, status, outputs)

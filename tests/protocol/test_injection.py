@@ -194,7 +194,7 @@ def test_str_subclass_cannot_inject(
 ) -> None:
     server = make_server(reply(b"804,8103\r\n"))
     with Client(config_for(server.port), timeout=2) as client:
-        assert client.set_piece_info(1, SneakyStr("ABC")).status == 8103
+        assert client.set_piece_info(1, SneakyStr("ABC")) is None
         with pytest.raises(InvalidArgument):  # its real length is 40, not 3
             client.set_piece_info(1, SneakyStr("A" * 40))
     server.stop()
@@ -208,7 +208,7 @@ def test_int_subclass_cannot_dodge_the_range(
     with Client(config_for(server.port), timeout=2) as client:
         with pytest.raises(InvalidArgument):
             client.measure_feature(1, SneakyInt(5000))
-        assert client.measure_feature(SneakyInt(7), SneakyInt(12)).status == 8101
+        assert client.measure_feature(SneakyInt(7), SneakyInt(12)) is None
     server.stop()
     assert server.received == b"802,7,12\r\n"
 

@@ -46,7 +46,8 @@ def test_default_profile_is_protocol_md_section_3() -> None:
         ),
         "MSR_Set_Piece_Info": (804, 8103, ("Robot_Id", "Piece_Sn"), ()),
         "MSR_View_Piece_Data": (805, 8104, ("Robot_Id", "Piece_Sn"), ()),
-        "MM_Calib": (701, 7101, ("State", *pose, *joints, "E1"), ("Done", *pose, *joints)),
+        # 14 fields: E1 is opt-in (listed in a profile's request to send it).
+        "MM_Calib": (701, 7101, ("State", *pose, *joints), ("Done", *pose, *joints)),
     }  # fmt: skip
     assert DEFAULT_PROFILE.request_terminator == b"\r\n"
     assert DEFAULT_PROFILE.reply_terminator == b"\r\n"
@@ -119,7 +120,7 @@ def test_override_changes_the_bytes_on_the_wire(
     )
     profile = write(tmp_path, OVERRIDE)
     with Client(config_for(server.port), timeout=2, profile=profile) as client:
-        assert client.switch_project(1, 5).status == 8105
+        assert client.switch_project(1, 5) is None
         start = client.start_measure(1, "zcl", "ABC", 2, customs=[1, 2, 3])
         assert (start.continuous_mode, start.status) == (0, 8100)
         end = client.end_measure(7)
@@ -139,7 +140,7 @@ def test_request_terminator_alternatives_on_the_wire(
 ) -> None:
     server = make_server([ReadLine(), Send(b"802,8101\n")])
     with Client(config_for(server.port), timeout=2, profile=write(tmp_path, text)) as client:
-        assert client.measure_feature(3, 999).status == 8101
+        assert client.measure_feature(3, 999) is None
     server.stop()
     end = text.split('"')[1].replace("\\r", "\r").replace("\\n", "\n").encode()
     assert server.received == b"802,3,999" + end

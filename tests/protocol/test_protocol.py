@@ -11,7 +11,14 @@ import pytest
 
 from mmkuka._errors import InvalidArgument, LocalProtocolError, ProtocolError
 from mmkuka._status import Status
-from mmkuka.protocol import RequestError, default_codec, format_float
+from mmkuka.protocol import (
+    DEFAULT_PROFILE,
+    RequestError,
+    WireCodec,
+    default_codec,
+    format_float,
+    profile_from_mapping,
+)
 
 codec = default_codec()
 
@@ -66,9 +73,19 @@ def test_start_measure_krl_int_extremes() -> None:
 
 
 def test_calibration_request_is_fixed_point_with_six_decimals() -> None:
+    # The default 701 request: 14 fields (state, X..C, A1..A6), E1 not on the wire.
     assert codec.encode_request("MM_Calib", CALIB_ARGS) == (
         b"701,0,1.500000,-2.250000,300.000000,0.000000,90.000000,-180.000000,"
-        b"0.000000,-90.000000,90.000000,0.123456,45.000000,0.000000,0.000000\r\n"
+        b"0.000000,-90.000000,90.000000,0.123456,45.000000,0.000000\r\n"
+    )
+
+
+def test_calibration_request_sends_e1_as_a_15th_field_when_the_profile_lists_it() -> None:
+    names = [*DEFAULT_PROFILE["MM_Calib"].request, "E1"]
+    with_e1 = WireCodec(profile_from_mapping({"commands": {"MM_Calib": {"request": names}}}))
+    assert with_e1.encode_request("MM_Calib", {**CALIB_ARGS, "E1": -12.5}) == (
+        b"701,0,1.500000,-2.250000,300.000000,0.000000,90.000000,-180.000000,"
+        b"0.000000,-90.000000,90.000000,0.123456,45.000000,0.000000,-12.500000\r\n"
     )
 
 

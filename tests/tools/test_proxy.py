@@ -237,7 +237,7 @@ def test_concurrent_and_sequential_connections(line_server: Server, tmp_path: Pa
             with Client(host="127.0.0.1", port=proxy.port, timeout=5,
                         persistent=persistent) as client:  # fmt: skip
                 for _ in range(5):
-                    assert client.switch_project(1, 1).status == 8105
+                    assert client.switch_project(1, 1) is None
                     assert client.end_measure(1).judge == 1
         except BaseException as exc:  # surfaced below
             errors.append(exc)
@@ -472,7 +472,7 @@ def test_proxy_as_a_real_subprocess(line_server: Server, tmp_path: Path) -> None
         assert first.startswith("mmkuka proxy: listening on 127.0.0.1:"), first
         port = int(first.split("listening on 127.0.0.1:")[1].split(",")[0])
         with Client(host="127.0.0.1", port=port, timeout=3) as client:
-            assert client.switch_project(1, 1).status == 8105
+            assert client.switch_project(1, 1) is None
         assert wait_for(lambda: any(r["dir"] == "close" for r in read_trace(log)))
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)

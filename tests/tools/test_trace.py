@@ -27,9 +27,8 @@ from mmkuka._trace import (
     make_record,
     read_trace,
     show_bytes,
-    tee_observer,
 )
-from mmkuka.protocol import load_profile
+from mmkuka.protocol import default_codec, load_profile
 
 REPLIES = {
     b"800": b"800,8105\r\n",
@@ -230,22 +229,6 @@ def test_show_bytes_escapes_everything_unprintable() -> None:
     assert show_bytes(b"a,\r\n\t\x00\\\xff") == "a,\\r\\n\\t\\x00\\\\\\xff"
 
 
-def test_tee_observer_isolates_failures() -> None:
-    seen: list[str] = []
-
-    def broken(event: str, conn: int, peer: str, data: bytes) -> None:
-        raise RuntimeError("boom")
-
-    def good(event: str, conn: int, peer: str, data: bytes) -> None:
-        seen.append(event)
-
-    tee_observer(broken, None, good)("tx", 1, "p", b"x")
-    assert seen == ["tx"]
-
-
-# -- trace= on Client and MM_Init_Socket ----------------------------------------------
-
-
 def test_client_trace_records_its_exchange(tmp_path: Path, server: LineServer) -> None:
     path = tmp_path / "client.jsonl"
     client = Client(host="127.0.0.1", port=server.port, timeout=2, trace=path)
@@ -295,16 +278,17 @@ def test_client_leaves_a_given_writer_open_and_tees_the_observer(
     assert len(stream.getvalue().splitlines()) == 5
 
 
-def test_client_tracer_is_a_wire_observer() -> None:
+def test_client_tracer_records_connection_events() -> None:
     records: list[dict[str, Any]] = []
     tracer = ClientTracer(None, on_record=records.append)
-    tracer("open", 1, "p", b"")
-    tracer("tx", 1, "p", b"800,1,1\r\n")
-    tracer("rx", 1, "p", b"800,8105\r\n")
-    tracer("rx", 1, "p", b"")
-    tracer("error", 1, "p", b"odd")  # not a transport event (open/tx/rx/close): ignored
-    tracer("close", 1, "p", b"")
+    codec = default_codec()
+    tracer("open", 1, "p", None)
+    tracer("request", 1, "p", codec.request("MSR_SW_PROJ", {"Robot_Id": 1, "Job": 1}))
+    tracer("reply", 1, "p", codec.decode_reply(b"800,8105", "MSR_SW_PROJ", b"800,8105\r\n"))
+    tracer("eof", 1, "p", None)  # implied by what follows: nothing written
+    tracer("close", 1, "p", None)
     assert [r["dir"] for r in records] == ["open", "request", "reply", "close"]
+    assert records[1]["raw"] == "800,1,1\r\n" and records[2]["raw"] == "800,8105\r\n"
     assert records[2]["decoded"]["ok"] is True
 
 

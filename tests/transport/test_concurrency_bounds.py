@@ -108,10 +108,10 @@ def test_persistent_connection_reusable_past_descriptor_1023(emulator: Emulator)
         client = mmkuka.Client(host=HOST, port=emulator.port, timeout=1.0, persistent=True)
         with client:
             for _ in range(3):
-                assert client.switch_project(1, 1).status == 8105
-            channel = client.transport._channel
-            assert channel is not None and channel._sock is not None
-            assert channel._sock.fileno() >= 1024
+                assert client.switch_project(1, 1) is None  # success; an error raises
+            link = client.transport._link
+            assert link is not None and link._sock is not None
+            assert link._sock.fileno() >= 1024
         assert len({exchange.conn for exchange in emulator.exchanges}) == 1  # reused
     finally:
         for fd in fillers:
@@ -137,7 +137,7 @@ def test_a_routine_waiting_behind_a_calibration_gives_minus_99_at_its_time_out(
         assert session.MSR_SW_PROJ(1, 1) == -99
         assert time.monotonic() - start <= 0.3 + 0.2
         assert isinstance(session.last_error, mmkuka.ReplyTimeout)
-        assert "still running after Time_Out" in str(session.last_error)
+        assert "still running at the deadline" in str(session.last_error)
     finally:
         thread.join(10)
     assert calibration == [7101]  # the calibration itself was not disturbed

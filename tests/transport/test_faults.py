@@ -28,7 +28,15 @@ from scripted_server import (
     reply,
 )
 
-from mmkuka import CommunicationError, FailedCount, MsrError, ProtocolError, ReplyTimeout
+from mmkuka import (
+    CommunicationError,
+    ConnectError,
+    ConnectTimeout,
+    FailedCount,
+    MsrError,
+    RemoteProtocolError,
+    ReplyTimeout,
+)
 from mmkuka._krl import KrlSession
 
 TIME_OUT_S = 0.4
@@ -52,9 +60,9 @@ class Fault:
 
 
 FAULTS: list[Fault] = [
-    Fault("connection refused", None, FAIL_OUT, CommunicationError, "Connection refused",
+    Fault("connection refused", None, FAIL_OUT, ConnectError, "Connection refused",
           where="refused"),
-    Fault("connect timeout (full backlog)", None, FAIL_OUT, ReplyTimeout, "timed out",
+    Fault("connect timeout (full backlog)", None, FAIL_OUT, ConnectTimeout, "timed out",
           where="backlog"),
     Fault("accepted, request read, silent", [ReadLine(), Silence()], FAIL_OUT, ReplyTimeout,
           "no complete reply"),
@@ -71,33 +79,33 @@ FAULTS: list[Fault] = [
     Fault("peer closes before replying", [ReadLine(), Close()], FAIL_OUT, CommunicationError,
           "closed the connection before replying"),
     Fault("peer closes mid-line", [ReadLine(), Send(b"803,8102,1"), Close()], FAIL_OUT,
-          ProtocolError, "closed in the middle of a record"),
+          RemoteProtocolError, "closed in the middle of a record"),
     Fault("peer resets after the request", [ReadLine(), Reset()], FAIL_OUT, CommunicationError,
           "Connection reset by peer"),
     Fault("peer resets mid-line", [ReadLine(), Send(b"803,81"), Sleep(0.05), Reset()], FAIL_OUT,
           CommunicationError, "Connection reset by peer"),
     Fault("garbage bytes (binary)", reply(b"\x16\x03\x01\xff\xfe\x80\r\n"), FAIL_OUT,
-          ProtocolError, "is not ASCII"),
-    Fault("garbage text", reply(b"HTTP/1.1 400 Bad Request\r\n"), FAIL_OUT, ProtocolError,
+          RemoteProtocolError, "is not ASCII"),
+    Fault("garbage text", reply(b"HTTP/1.1 400 Bad Request\r\n"), FAIL_OUT, RemoteProtocolError,
           "echoes command 'HTTP/1.1 400 Bad Req'"),
     Fault("garbage without terminator", [ReadLine(), Send(b"\x01\x02garbage"), Silence()],
           FAIL_OUT, ReplyTimeout, "9 byte(s) of an unfinished record held"),
     Fault("reply without terminator, then silence", [ReadLine(), Send(OK_REPLY[:-2]), Silence()],
           FAIL_OUT, ReplyTimeout, "16 byte(s) of an unfinished record held"),
     Fault("reply without terminator, then close", [ReadLine(), Send(OK_REPLY[:-2]), Close()],
-          FAIL_OUT, ProtocolError, "closed in the middle of a record"),
-    Fault("wrong command echo", reply(b"802,8102,1,2,3,4\r\n"), FAIL_OUT, ProtocolError,
+          FAIL_OUT, RemoteProtocolError, "closed in the middle of a record"),
+    Fault("wrong command echo", reply(b"802,8102,1,2,3,4\r\n"), FAIL_OUT, RemoteProtocolError,
           "echoes command '802', expected 803"),
-    Fault("non-integer status", reply(b"803,8102.0,1,2,3,4\r\n"), FAIL_OUT, ProtocolError,
+    Fault("non-integer status", reply(b"803,8102.0,1,2,3,4\r\n"), FAIL_OUT, RemoteProtocolError,
           "status '8102.0' is not a decimal integer"),
-    Fault("extra fields", reply(b"803,8102,1,2,3,4,5\r\n"), FAIL_OUT, ProtocolError,
+    Fault("extra fields", reply(b"803,8102,1,2,3,4,5\r\n"), FAIL_OUT, RemoteProtocolError,
           "carries 5 output field(s), the profile expects 4"),
-    Fault("missing fields", reply(b"803,8102,1,2\r\n"), FAIL_OUT, ProtocolError,
+    Fault("missing fields", reply(b"803,8102,1,2\r\n"), FAIL_OUT, RemoteProtocolError,
           "carries 2 output field(s), the profile expects 4"),
-    Fault("output out of range", reply(b"803,8102,2,0,0,0\r\n"), FAIL_OUT, ProtocolError,
+    Fault("output out of range", reply(b"803,8102,2,0,0,0\r\n"), FAIL_OUT, RemoteProtocolError,
           "output Judge"),
     Fault("oversize reply beyond BUFFSIZE", [ReadLine(), Send(b"8" * 70000), Silence()],
-          FAIL_OUT, ProtocolError, "without a record end (BUFFSIZE limit 65534)"),
+          FAIL_OUT, RemoteProtocolError, "without a record end (BUFFSIZE limit 65534)"),
     Fault("two replies in one segment", reply(OK_REPLY + b"803,8005\r\n"), OK_OUT, None),
     Fault("NUL padding", reply(b"\x00\x00" + OK_REPLY[:-2] + b"\x00\x00\x00\r\n\x00\x00"),
           OK_OUT, None),

@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 
 import pytest
+from netutil import exchange_line
 from scripted_server import (
     HOST,
     Action,
@@ -153,7 +154,7 @@ def test_injected_sleep_bounds_the_retry_schedule() -> None:
     transport = Transport(HOST, port, connect_timeout=0.5, sleep=sleep)
     start = time.monotonic()
     with pytest.raises(CommunicationError):
-        transport.exchange(END_REQUEST, time.monotonic() + 0.4)
+        exchange_line(transport, END_REQUEST, time.monotonic() + 0.4)
     elapsed = time.monotonic() - start
     assert elapsed <= 0.4 + 0.2
     assert waits and sum(waits) <= 0.4

@@ -1,4 +1,4 @@
-"""Transport and Channel over real loopback sockets: bytes, flags, persistence, deadlines."""
+"""Transport and its links over real loopback sockets: bytes, flags, persistence, deadlines."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable
 
 import pytest
+from netutil import exchange_line
 from scripted_server import (
     HOST,
     Call,
@@ -25,6 +26,7 @@ from scripted_server import (
 
 from mmkuka._errors import CommunicationError, ProtocolError, ReplyTimeout
 from mmkuka._transport import ConnectPolicy, Flags, Transport
+from mmkuka.protocol import default_codec
 
 MakeServer = Callable[..., ScriptedServer]
 MARGIN_S = 0.5  # issue 2: a failing call returns within its deadline + 0.5 s
@@ -45,8 +47,8 @@ def refused_port() -> int:
 def test_per_command_exchange(make_server: MakeServer) -> None:
     server = make_server(reply(b"800,8105\r\n"))
     transport = Transport(HOST, server.port)
-    assert transport.exchange(b"800,1,1\r\n", deadline()) == b"800,8105"
-    assert transport.exchange(b"800,1,2\r\n", deadline()) == b"800,8105"
+    assert exchange_line(transport, b"800,1,1\r\n", deadline()) == b"800,8105"
+    assert exchange_line(transport, b"800,1,2\r\n", deadline()) == b"800,8105"
     server.wait_idle()  # the client closed both connections
     assert server.connection_count == 2
     assert [bytes(log.received) for log in server.logs] == [b"800,1,1\r\n", b"800,1,2\r\n"]
@@ -57,14 +59,14 @@ def test_persistent_exchange_uses_one_connection(make_server: MakeServer) -> Non
     server = make_server([Serve()])
     transport = Transport(HOST, server.port, persistent=True)
     for i in range(1, 6):
-        assert transport.exchange(f"802,1,{i}\r\n".encode(), deadline()) == b"802,8101"
+        assert exchange_line(transport, f"802,1,{i}\r\n".encode(), deadline()) == b"802,8101"
     assert server.connection_count == 1
     transport.close()
     transport.close()  # idempotent
     server.wait_idle()
     assert server.logs[0].lines == [f"802,1,{i}".encode() for i in range(1, 6)]
     # After close, the next exchange opens a new connection.
-    assert transport.exchange(b"805,1,a\r\n", deadline()) == b"805,8104"
+    assert exchange_line(transport, b"805,1,a\r\n", deadline()) == b"805,8104"
     assert server.connection_count == 2
     transport.close()
 
@@ -75,7 +77,7 @@ def test_persistent_reconnects_before_sending_when_the_server_closed(
     server = make_server([*reply(b"800,8105\r\n"), Close()])
     transport = Transport(HOST, server.port, persistent=True)
     for i in range(1, 4):
-        assert transport.exchange(f"800,1,{i}\r\n".encode(), deadline()) == b"800,8105"
+        assert exchange_line(transport, f"800,1,{i}\r\n".encode(), deadline()) == b"800,8105"
         server.logs[-1].done.wait(5)  # the server has closed its end
     transport.close()
     server.stop()
@@ -95,10 +97,10 @@ def test_persistent_stray_second_reply_is_not_taken_for_the_next_answer(
         reply(b"800,8003\r\n"),
     )
     transport = Transport(HOST, server.port, persistent=True, flags=flags, recv_flag=30)
-    assert transport.exchange(b"800,1,1\r\n", deadline()) == b"800,8105"
+    assert exchange_line(transport, b"800,1,1\r\n", deadline()) == b"800,8105"
     assert flags[30]  # a complete record is held, not yet read (KUKA receive flag)
     # The held record is stale: the next exchange reconnects instead of returning it.
-    assert transport.exchange(b"800,1,2\r\n", deadline()) == b"800,8003"
+    assert exchange_line(transport, b"800,1,2\r\n", deadline()) == b"800,8003"
     assert server.connection_count == 2
     assert not flags[30]
     transport.close()
@@ -114,7 +116,7 @@ def test_alive_flag_is_on_exactly_while_connected(make_server: MakeServer) -> No
     server = make_server([ReadLine(), Call(observe), Send(b"803,8102,1,0,0,0\r\n")])
     transport = Transport(HOST, server.port, flags=flags, alive_flag=20, recv_flag=30)
     assert not flags[20]
-    assert transport.exchange(b"803,1\r\n", deadline()) == b"803,8102,1,0,0,0"
+    assert exchange_line(transport, b"803,1\r\n", deadline()) == b"803,8102,1,0,0,0"
     assert seen == [(True, False)]
     assert not flags[20] and not flags[30]
 
@@ -124,7 +126,7 @@ def test_flags_are_dropped_on_failure_too(make_server: MakeServer) -> None:
     server = make_server([ReadLine(), Send(b"800,81"), Close()])
     transport = Transport(HOST, server.port, flags=flags, alive_flag=20, recv_flag=30)
     with pytest.raises(ProtocolError):
-        transport.exchange(b"800,1,1\r\n", deadline())
+        exchange_line(transport, b"800,1,1\r\n", deadline())
     assert not flags[20] and not flags[30]
 
 
@@ -145,7 +147,7 @@ def test_wire_bytes_are_logged_at_debug(
 ) -> None:
     server = make_server(reply(b"805,8104\r\n"))
     caplog.set_level(logging.DEBUG, logger="mmkuka.wire")
-    Transport(HOST, server.port).exchange(b"805,1,ert\r\n", deadline())
+    exchange_line(Transport(HOST, server.port), b"805,1,ert\r\n", deadline())
     wire = [r.getMessage() for r in caplog.records if r.name == "mmkuka.wire"]
     assert len(wire) == 2
     assert wire[0].startswith(f"tx {HOST}:{server.port} #") and wire[0].endswith(
@@ -160,7 +162,7 @@ def test_wire_bytes_are_not_logged_above_debug(
 ) -> None:
     server = make_server(reply(b"805,8104\r\n"))
     caplog.set_level(logging.INFO, logger="mmkuka.wire")
-    Transport(HOST, server.port).exchange(b"805,1,ert\r\n", deadline())
+    exchange_line(Transport(HOST, server.port), b"805,1,ert\r\n", deadline())
     assert not [r for r in caplog.records if r.name == "mmkuka.wire"]
 
 
@@ -176,7 +178,7 @@ def test_observer_sees_every_event_and_cannot_break_the_exchange(
 
     server = make_server(reply(b"802,8101\r\n"))
     transport = Transport(HOST, server.port, observer=observer)
-    assert transport.exchange(b"802,1,1\r\n", deadline()) == b"802,8101"
+    assert exchange_line(transport, b"802,1,1\r\n", deadline()) == b"802,8101"
     assert events == [
         ("open", b""), ("tx", b"802,1,1\r\n"), ("rx", b"802,8101\r\n"), ("close", b""),
     ]  # fmt: skip
@@ -193,7 +195,7 @@ def test_refused_is_a_communication_error_after_retrying_until_connect_timeout()
     transport = Transport(HOST, port, connect_timeout=0.3, sleep=sleep)
     start = time.monotonic()
     with pytest.raises(CommunicationError, match="Connection refused") as excinfo:
-        transport.exchange(b"800,1,1\r\n", deadline(5))
+        exchange_line(transport, b"800,1,1\r\n", deadline(5))
     elapsed = time.monotonic() - start
     assert isinstance(excinfo.value, ConnectionError)
     assert not isinstance(excinfo.value, TimeoutError)
@@ -208,7 +210,7 @@ def test_connect_retries_stop_at_the_call_deadline_even_with_a_fake_sleep() -> N
     transport = Transport(HOST, port, connect_timeout=60, sleep=lambda s: None)
     start = time.monotonic()
     with pytest.raises(CommunicationError):
-        transport.exchange(b"800,1,1\r\n", deadline(0.3))
+        exchange_line(transport, b"800,1,1\r\n", deadline(0.3))
     assert time.monotonic() - start <= 0.3 + MARGIN_S
 
 
@@ -216,7 +218,7 @@ def test_connect_retries_find_a_server_that_comes_up_late(make_server: MakeServe
     server = make_server(reply(b"800,8105\r\n"), listen_delay=0.3)
     transport = Transport(HOST, server.port, connect_timeout=3)
     start = time.monotonic()
-    assert transport.exchange(b"800,1,1\r\n", deadline(3)) == b"800,8105"
+    assert exchange_line(transport, b"800,1,1\r\n", deadline(3)) == b"800,8105"
     assert time.monotonic() - start >= 0.25
     server.stop()
     assert server.connection_count == 1 and server.lines == [b"800,1,1"]
@@ -227,7 +229,7 @@ def test_connect_timeout_on_a_full_backlog() -> None:
         transport = Transport(HOST, port, connect_timeout=0.3)
         start = time.monotonic()
         with pytest.raises(ReplyTimeout, match="timed out") as excinfo:
-            transport.exchange(b"800,1,1\r\n", deadline(5))
+            exchange_line(transport, b"800,1,1\r\n", deadline(5))
         elapsed = time.monotonic() - start
     assert isinstance(excinfo.value, TimeoutError)
     assert 0.25 <= elapsed <= 0.3 + MARGIN_S
@@ -238,7 +240,7 @@ def test_reply_deadline(make_server: MakeServer) -> None:
     transport = Transport(HOST, server.port)
     start = time.monotonic()
     with pytest.raises(ReplyTimeout, match="before the deadline"):
-        transport.exchange(b"800,1,1\r\n", deadline(0.3))
+        exchange_line(transport, b"800,1,1\r\n", deadline(0.3))
     assert 0.25 <= time.monotonic() - start <= 0.3 + MARGIN_S
 
 
@@ -246,22 +248,22 @@ def test_expired_deadline_sends_nothing(make_server: MakeServer) -> None:
     server = make_server([Silence()])
     transport = Transport(HOST, server.port)
     with pytest.raises(ReplyTimeout):
-        transport.exchange(b"800,1,1\r\n", time.monotonic() - 1)
+        exchange_line(transport, b"800,1,1\r\n", time.monotonic() - 1)
     server.stop()
     assert server.received == b""
 
 
-def test_closed_channel_refuses_to_send(make_server: MakeServer) -> None:
+def test_closed_link_refuses_to_send(make_server: MakeServer) -> None:
     server = make_server([Silence()])
-    channel = Transport(HOST, server.port).open_channel(deadline())
-    assert not channel.closed
-    channel.close()
-    channel.close()
-    assert channel.closed and not channel.is_reusable()
-    with pytest.raises(CommunicationError, match="is closed"):
-        channel.send(b"800,1,1\r\n", deadline())
-    with pytest.raises(CommunicationError, match="is closed"):
-        channel.receive(deadline())
+    transport = Transport(HOST, server.port)
+    with transport.link(deadline()) as link:
+        assert not link.closed and link.reusable()
+        link.close()
+        link.close()
+        assert link.closed and not link.reusable()
+        request = default_codec().request("MSR_SW_PROJ", {"Robot_Id": 1, "Job": 1})
+        with pytest.raises(CommunicationError, match="is closed"):
+            link.exchange(request, deadline())
 
 
 def test_refused_is_reported_as_refused_when_time_runs_out_between_attempts() -> None:
@@ -270,7 +272,7 @@ def test_refused_is_reported_as_refused_when_time_runs_out_between_attempts() ->
     port = refused_port()
     transport = Transport(HOST, port, connect_timeout=0.2, sleep=lambda s: time.sleep(s + 0.1))
     with pytest.raises(CommunicationError, match="Connection refused") as excinfo:
-        transport.exchange(b"800,1,1\r\n", deadline(5))
+        exchange_line(transport, b"800,1,1\r\n", deadline(5))
     assert not isinstance(excinfo.value, ReplyTimeout)
     assert isinstance(excinfo.value.__cause__, ConnectionRefusedError)
 
@@ -280,7 +282,7 @@ def test_refused_with_a_connect_window_too_short_to_retry() -> None:
     transport = Transport(HOST, port, connect_timeout=0.001)
     for _ in range(20):
         with pytest.raises(CommunicationError, match="Connection refused") as excinfo:
-            transport.exchange(b"800,1,1\r\n", deadline(5))
+            exchange_line(transport, b"800,1,1\r\n", deadline(5))
         assert isinstance(excinfo.value.__cause__, ConnectionRefusedError)
 
 
