@@ -29,14 +29,20 @@ from mmkuka._calibration import (
 )
 from mmkuka._checks import check_seconds
 from mmkuka._config import DEFAULT_CONFIG_NAME, EkiConfig, load_config
-from mmkuka._errors import CalibrationFailed, CommunicationError, InvalidArgument, MsrError
+from mmkuka._errors import (
+    CalibrationFailed,
+    CommunicationError,
+    InvalidArgument,
+    MsrError,
+    RemoteProtocolError,
+)
 from mmkuka._net import is_loopback
 from mmkuka._trace import ClientTracer, TraceWriter, client_tracer
 from mmkuka._transport import ConnectPolicy, Flags, Transport, WireObserver
 from mmkuka.protocol._fields import FieldValue
 from mmkuka.protocol._framing import PADDING
-from mmkuka.protocol.codec import Reply, WireCodec
-from mmkuka.protocol.profile import COMMANDS, WireProfile, load_profile
+from mmkuka.protocol.codec import Reply, Request, WireCodec
+from mmkuka.protocol.profile import WireProfile, load_profile
 
 __all__ = [
     "Client",
@@ -118,6 +124,18 @@ class Exchange:
     elapsed_s: float
 
 
+def key_args(args: Mapping[str, object]) -> dict[str, object]:
+    """The arguments an error message names: the first IN parameters (part ID, then
+    the name, SN or feature)."""
+    return dict(list(args.items())[:_KEY_ARGS])
+
+
+def _outputs_of(reply: Reply, args: Mapping[str, object]) -> Mapping[str, FieldValue]:
+    if not reply.ok:
+        raise MsrError(reply.routine, reply.status, key_args(args))
+    return reply.outputs
+
+
 class Client:
     """A connection manager for one Mech-Metrics server.
 
@@ -171,7 +189,7 @@ class Client:
             origin = "host=" if host is not None else config.source
             log.info("connecting to %s:%d (from %s)", config.ip, config.port, origin)
         self.flags = flags if flags is not None else Flags()
-        self.last_exchange: Exchange | None = None
+        self._last: tuple[Request, bytes | None, float, float] | None = None
         # Opened last, once everything else is valid, so a bad argument leaks no file.
         self.tracer: ClientTracer | None = None
         if trace is not None:
@@ -225,25 +243,40 @@ class Client:
                 the message names the routine and the deadline.
             RemoteProtocolError: the reply breaks the protocol.
         """
-        self.last_exchange = None  # never leave a stale pair behind a refused argument
+        self._last = None  # never leave a stale pair behind a refused argument
         request = self.codec.request(routine, args)  # refuses bad arguments, unsent
-        start = time.monotonic()
         if deadline is None:
             seconds = self.timeout if timeout is None else check_seconds("timeout", timeout)
-            deadline = start + seconds
-        record: bytes | None = None
+            deadline = time.monotonic() + seconds
+        return self._exchange(request, deadline)
+
+    def _exchange(self, request: Request, deadline: float) -> Reply:
+        """The one call path: run ``request`` before ``deadline``, remember the pair."""
+        start = time.monotonic()
         try:
             reply = self.transport.exchange(request, deadline)
-            record = reply.raw.strip(PADDING)
-            return reply
         except CommunicationError as exc:
-            raw = getattr(exc, "raw", b"")
-            record = raw.strip(PADDING) if raw else None
+            record = exc.raw if isinstance(exc, RemoteProtocolError) and not exc.partial else None
+            self._last = (request, record, start, time.monotonic())
             # The transport knows the peer; the caller wants the routine and the deadline.
-            exc.args = (f"{routine}: {exc} (deadline {deadline - start:.3g} s)", *exc.args[1:])
+            exc.args = (
+                f"{request.routine}: {exc} (deadline {deadline - start:.3g} s)",
+                *exc.args[1:],
+            )
             raise
-        finally:
-            self.last_exchange = Exchange(routine, request.raw, record, time.monotonic() - start)
+        self._last = (request, reply.raw, start, time.monotonic())
+        return reply
+
+    @property
+    def last_exchange(self) -> Exchange | None:
+        """The last request/reply pair (see :class:`Exchange`), or None before any or
+        after a refused argument."""
+        last = self._last
+        if last is None:
+            return None
+        request, raw, start, end = last
+        record = raw.strip(PADDING) if raw else None
+        return Exchange(request.routine, request.raw, record, end - start)
 
     def call(self, routine: str, args: Mapping[str, object]) -> Mapping[str, FieldValue]:
         """Like :meth:`request`, but raise :class:`~mmkuka.MsrError` on an error status.
@@ -261,14 +294,14 @@ class Client:
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed (see :meth:`request`).
         """
-        reply = self.request(routine, args)
-        if not reply.ok:
-            raise MsrError(routine, reply.status, dict(list(args.items())[:_KEY_ARGS]))
-        return reply.outputs
+        return _outputs_of(self.request(routine, args), args)
 
     def _call(self, routine: str, *values: object) -> Mapping[str, FieldValue]:
         """:meth:`call` with the IN parameters in the routine's order (the command table)."""
-        return self.call(routine, COMMANDS[routine].bind(values))
+        self._last = None
+        request = self.codec.request_for(routine, values)
+        reply = self._exchange(request, time.monotonic() + self.timeout)
+        return _outputs_of(reply, request.args)
 
     # -- the six measurement commands ---------------------------------------------
 

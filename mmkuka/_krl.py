@@ -32,7 +32,7 @@ from mmkuka._calibration import (
     check_calibration_args,
 )
 from mmkuka._checks import check_int, check_seconds
-from mmkuka._client import Client
+from mmkuka._client import Client, key_args
 from mmkuka._config import load_config
 from mmkuka._errors import (
     CalibrationFailed,
@@ -45,7 +45,7 @@ from mmkuka._status import Status
 from mmkuka._trace import TraceWriter
 from mmkuka._transport import Flags, WireObserver
 from mmkuka.protocol._fields import FieldValue
-from mmkuka.protocol.profile import COMMANDS, WireProfile
+from mmkuka.protocol.profile import WireProfile
 
 __all__ = [
     "MSR_SW_PROJ",
@@ -238,16 +238,17 @@ class KrlSession:
         named by the command table.
         """
         deadline = time.monotonic() + self.time_out
-        args = COMMANDS[routine].bind(values)
+        client = self.client
+        request = client.codec.request_for(routine, values)  # refuses bad arguments, unsent
         try:
-            reply = self.client.request(routine, args, deadline=deadline)
+            reply = client._exchange(request, deadline)
         except CommunicationError as exc:
-            return self._communication_failed(routine, exc), self.client.codec.zero_outputs(routine)
+            return self._communication_failed(routine, exc), client.codec.zero_outputs(routine)
         if reply.ok:
-            self.last_error = None
+            self._outcome.error = None
         else:
-            self.last_error = MsrError(routine, reply.status, dict(list(args.items())[:3]))
-            log.info("%s: server answered %s", routine, self.last_error)
+            self._outcome.error = error = MsrError(routine, reply.status, key_args(request.args))
+            log.info("%s: server answered %s", routine, error)
         return reply.status, reply.outputs
 
     def _communication_failed(self, routine: str, exc: CommunicationError) -> int:

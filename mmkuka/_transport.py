@@ -24,6 +24,7 @@ from __future__ import annotations
 import errno
 import itertools
 import logging
+import os
 import socket
 import threading
 import time
@@ -116,6 +117,15 @@ class Flags:
             else:
                 self._on.discard(index)
 
+    def _update(self, on: int | None, off: tuple[int | None, ...] = ()) -> None:
+        """Set one flag and clear others under one lock (the transport's hot path;
+        the indexes were checked when the transport was made)."""
+        with self._lock:
+            if on is not None:
+                self._on.add(on)
+            for index in off:
+                self._on.discard(index)
+
     def __repr__(self) -> str:
         return f"Flags(on={sorted(self._on)})"
 
@@ -179,7 +189,7 @@ class Link:
         peer: ``host:port``.
     """
 
-    __slots__ = ("_sock", "_transport", "conn", "id", "peer")
+    __slots__ = ("_fresh", "_sock", "_transport", "conn", "id", "peer")
 
     def __init__(self, transport: Transport, sock: socket.socket) -> None:
         self._transport = transport
@@ -189,6 +199,7 @@ class Link:
         )
         self.id = next(_connection_ids)
         self.peer = transport.peer
+        self._fresh = True  # nothing sent on it yet
         transport._opened(self)
 
     @property
@@ -224,12 +235,36 @@ class Link:
             RemoteProtocolError: the reply (or something before it) breaks the protocol.
             CommunicationError: send or receive failed, or the peer closed first.
         """
+        if self._fresh:
+            self._look_before_sending()
         return self._exchange(self.conn.send(request), request, deadline)
 
     def exchange_line(self, data: bytes, routine: str | None, deadline: float) -> Reply:
         """Send a line as it is (``mmkuka send``); the reply is decoded as ``routine``'s
         or, for None, by its own command code. Raises as :meth:`exchange`."""
+        if self._fresh:
+            self._look_before_sending()
         return self._exchange(self.conn.send_raw(data, routine), None, deadline)
+
+    def _look_before_sending(self) -> None:
+        """On a fresh connection, take what the server sent unasked (a banner).
+
+        Such bytes would be read as the reply; the connection then refuses to send
+        (a RemoteProtocolError naming them). One non-blocking read; a reused
+        persistent connection was checked by :meth:`reusable` instead.
+        """
+        sock = self._sock
+        self._fresh = False
+        if sock is None:
+            return
+        try:
+            # The descriptor of a socket with a timeout is non-blocking: one read()
+            # answers at once (socket.recv would poll first, up to the timeout).
+            early = os.read(sock.fileno(), 65536)
+        except OSError:  # nothing there (the usual case), or a fault the send reports
+            return
+        if early:
+            self.conn.receive_data(early)
 
     def _exchange(self, data: bytes, request: Request | None, deadline: float) -> Reply:
         sock = self._sock
@@ -245,7 +280,11 @@ class Link:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise ReplyTimeout(f"deadline passed before sending to {self.peer}")
-            sock.settimeout(remaining)
+            if sock.gettimeout() != remaining:
+                # A reused socket was peeked at without a timeout. (A fresh one keeps
+                # its connect timeout: a request of a few bytes into an empty socket
+                # buffer does not wait, and the receive below sets the deadline.)
+                sock.settimeout(remaining)
             sock.sendall(data)
         except TimeoutError:
             conn.send_failed()
@@ -253,44 +292,40 @@ class Link:
         except OSError as exc:
             conn.send_failed()
             raise CommunicationError(f"send to {self.peer} failed: {exc}") from exc
-        while True:
+        debug = wire_log.isEnabledFor(logging.DEBUG)
+        while True:  # nothing is held after a send: receive first, then look
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                error = ReplyTimeout(
+                    f"no complete reply from {self.peer} before the deadline"
+                    f" ({conn.pending} byte(s) of an unfinished record held)"
+                )
+                error.raw = conn.held()
+                raise error
             try:
+                sock.settimeout(remaining)
+                chunk = sock.recv(65536)
+            except TimeoutError:
+                continue  # the loop re-checks the deadline and raises ReplyTimeout
+            except OSError as exc:
+                raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
+            if debug:
+                wire_log.debug("rx %s #%d %r", self.peer, self.id, chunk)
+            try:
+                if not chunk and transport._listening:
+                    transport._notify("eof", self, None, b"")
+                conn.receive_data(chunk)
                 event = conn.next_event()
             except RemoteProtocolError as exc:
                 if transport._listening:
                     transport._notify("error", self, exc, exc.raw)
                 raise
             if event is NEED_DATA:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    error = ReplyTimeout(
-                        f"no complete reply from {self.peer} before the deadline"
-                        f" ({conn.pending} byte(s) of an unfinished record held)"
-                    )
-                    error.raw = conn.held()
-                    raise error
-                try:
-                    sock.settimeout(remaining)
-                    chunk = sock.recv(65536)
-                except TimeoutError:
-                    continue  # the loop re-checks the deadline and raises ReplyTimeout
-                except OSError as exc:
-                    raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
-                if wire_log.isEnabledFor(logging.DEBUG):
-                    wire_log.debug("rx %s #%d %r", self.peer, self.id, chunk)
-                if not chunk and transport._listening:
-                    transport._notify("eof", self, None, b"")
-                try:
-                    conn.receive_data(chunk)
-                except RemoteProtocolError as exc:
-                    if transport._listening:
-                        transport._notify("error", self, exc, exc.raw)
-                    raise
                 continue
             if isinstance(event, Reply):
-                if transport._recv_flag is not None:
-                    # The record is read now; the flag stays on only if another waits.
-                    transport._set_flag(transport._recv_flag, conn.has_record())
+                if transport._recv_flag is not None and conn.has_record():
+                    # The record is read now; the flag is on only while another waits.
+                    transport.flags._update(transport._recv_flag)  # type: ignore[union-attr]
                 if transport._listening:
                     transport._notify("reply", self, event, event.raw)
                 return event
@@ -384,10 +419,6 @@ class Transport:
 
     # -- events ---------------------------------------------------------------------
 
-    def _set_flag(self, index: int, value: bool) -> None:
-        assert self.flags is not None
-        self.flags[index] = value
-
     def _notify(
         self, kind: str, link: Link, event: Request | Reply | Exception | None, data: bytes
     ) -> None:
@@ -416,16 +447,14 @@ class Transport:
             self.observer(self._OBSERVED[kind], link.id, link.peer, data)
 
     def _opened(self, link: Link) -> None:
-        if self._alive_flag is not None:
-            self._set_flag(self._alive_flag, True)
+        if self.flags is not None:
+            self.flags._update(self._alive_flag)
         if self._listening:
             self._notify("open", link, None, b"")
 
     def _closed(self, link: Link) -> None:
-        if self._alive_flag is not None:
-            self._set_flag(self._alive_flag, False)
-        if self._recv_flag is not None:
-            self._set_flag(self._recv_flag, False)
+        if self.flags is not None:
+            self.flags._update(None, (self._alive_flag, self._recv_flag))
         if self._listening:
             self._notify("close", link, None, b"")
 
@@ -531,15 +560,12 @@ class Transport:
         self._acquire(deadline)
         try:
             link = self._take_link(deadline)
+            kept = False
             try:
                 yield link
-            except BaseException:
-                link.close()
-                raise
-            if self.persistent:
-                self._link = link
-            else:
-                link.close()
+                kept = True
+            finally:
+                self._put_back(link, kept)
         finally:
             self._lock.release()
 
@@ -551,6 +577,12 @@ class Transport:
             log.info("persistent connection to %s is stale; reconnecting", self.peer)
             link.close()
         return Link(self, self._connect(deadline))
+
+    def _put_back(self, link: Link, healthy: bool) -> None:
+        if healthy and self.persistent:
+            self._link = link
+        else:
+            link.close()
 
     def exchange(self, request: Request, deadline: float) -> Reply:
         """Send one request and return its reply, before ``deadline``.
@@ -565,8 +597,21 @@ class Transport:
             CommunicationError: send or receive failed.
             RemoteProtocolError: the reply breaks the protocol.
         """
-        with self.link(deadline) as link:
-            return link.exchange(request, deadline)
+        # link() spelled out: this is every routine's path, and a generator-based
+        # context manager costs more than the rest of the bookkeeping together.
+        lock = self._lock
+        if not lock.acquire(blocking=False):
+            self._acquire(deadline)
+        try:
+            link = self._take_link(deadline)
+            reply = None
+            try:
+                reply = link.exchange(request, deadline)
+            finally:
+                self._put_back(link, reply is not None)
+            return reply
+        finally:
+            lock.release()
 
     def close(self) -> None:
         """Close a persistent connection if one is open; idempotent."""

@@ -34,6 +34,7 @@ from mmkuka.protocol.profile import DEFAULT_PROFILE, CommandProfile, WireProfile
 __all__ = ["Reply", "Request", "RequestError", "WireCodec", "default_codec"]
 
 _COMMUNICATION_ERROR = int(Status.COMMUNICATION_ERROR)
+_MEMO_SIZE = 1024  # distinct lines memoised per codec and direction
 
 
 @attrs.frozen
@@ -126,6 +127,11 @@ class WireCodec:
             self._plans[routine] = plan
             self._by_code[str(command.code)] = plan
         self._success_codes = {c.success: c.routine for c in profile.commands.values()}
+        # Robots repeat the same few lines all day (802,1,1 / 802,8101): both directions
+        # are memoised, bounded. Only exact int/str argument values are memoised, so a
+        # bool or an int subclass never meets a cached line (True == 1 hashes alike).
+        self._requests: dict[tuple[str, tuple[object, ...]], tuple[tuple[type, ...], Request]] = {}
+        self._replies: dict[tuple[str | None, bytes, bytes], Reply] = {}
 
     def _plan(self, routine: str) -> _Plan:
         try:
@@ -170,6 +176,30 @@ class WireCodec:
         """Validate ``args`` and return the complete request line, terminator included."""
         return self.request(routine, args).raw
 
+    def request_for(self, routine: str, values: tuple[object, ...]) -> Request:
+        """:meth:`request` with the IN parameters in the routine's order (memoised).
+
+        Raises:
+            InvalidArgument: a value breaks its rule, or a sent field is missing.
+            LocalProtocolError: an unknown routine, or too many values.
+        """
+        key = (routine, values)
+        try:
+            kinds, request = self._requests[key]
+        except (KeyError, TypeError):  # not seen yet, or an unhashable value
+            pass
+        else:
+            if tuple(map(type, values)) == kinds:
+                return request
+        plan = self._plan(routine)
+        request = self.request(routine, plan.command.spec.bind(values))
+        kinds = tuple(map(type, values))
+        if all(kind is int or kind is str for kind in kinds):
+            if len(self._requests) >= _MEMO_SIZE:
+                self._requests.clear()
+            self._requests[key] = (kinds, request)
+        return request
+
     def request(self, routine: str, args: Mapping[str, object]) -> Request:
         """Validate ``args`` and return the :class:`Request` with its wire bytes in ``raw``.
 
@@ -199,6 +229,19 @@ class WireCodec:
                 never travels on the wire (-99) or that is another command's success
                 code, or a success reply whose outputs do not match the profile.
         """
+        key = (routine, record, raw)
+        if raw:
+            cached = self._replies.get(key)
+            if cached is not None:
+                return cached
+        reply = self._decode_reply(record, routine, raw)
+        if raw:
+            if len(self._replies) >= _MEMO_SIZE:
+                self._replies.clear()
+            self._replies[key] = reply
+        return reply
+
+    def _decode_reply(self, record: bytes, routine: str | None, raw: bytes) -> Reply:
         try:
             fields = record.decode("ascii").split(",")
         except UnicodeDecodeError:

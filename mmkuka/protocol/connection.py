@@ -38,7 +38,7 @@ from typing import Final
 import attrs
 
 from mmkuka._errors import LocalProtocolError, RemoteProtocolError
-from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer
+from mmkuka.protocol._framing import DEFAULT_EOS, PADDING, LineBuffer
 from mmkuka.protocol.codec import Reply, Request, WireCodec, default_codec
 from mmkuka.protocol.profile import DEFAULT_PROFILE, WireProfile
 
@@ -247,6 +247,10 @@ class Connection:
             self.closed = True
             return
         if not self._asked and self.role is Role.ROBOT and not self._relay:
+            if not self._buffer.pending and not data.strip(PADDING):
+                # Padding, or the LF of a CR LF whose CR already ended the reply
+                # (CR alone is an end string): part of no record, so dropped.
+                return
             self._early = True
         try:
             self._buffer.feed(data)

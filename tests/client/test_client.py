@@ -12,7 +12,6 @@ from scripted_server import (
     Close,
     ReadLine,
     ScriptedServer,
-    Send,
     Serve,
     Silence,
     reply,
@@ -266,12 +265,3 @@ def test_shared_persistent_client_serialises_threads(
     assert not mismatches
     server.stop()
     assert server.connection_count == 1 and server.request_count == 100
-
-
-def test_reply_before_request_is_still_one_reply(
-    make_server: MakeServer, config_for: ConfigFor
-) -> None:
-    # A server that answers early: the client reads one record and is done.
-    server = make_server([Send(b"804,8103\r\n"), ReadLine()])
-    with Client(config_for(server.port), timeout=2) as client:
-        assert client.set_piece_info(1, "x") is None

@@ -1,0 +1,261 @@
+"""The sans-IO connection, in memory: a robot-side and a server-side Connection fed each
+other's bytes (split at every byte boundary), no sockets, no clocks, no threads."""
+
+from __future__ import annotations
+
+import pytest
+
+from mmkuka import InvalidArgument, LocalProtocolError, RemoteProtocolError, RequestError
+from mmkuka.protocol import (
+    NEED_DATA,
+    Connection,
+    ConnectionClosed,
+    Refusal,
+    Reply,
+    Request,
+    Role,
+    default_codec,
+    profile_from_mapping,
+)
+
+CYCLE: list[tuple[str, dict[str, object], int, dict[str, object]]] = [
+    ("MSR_SW_PROJ", {"Robot_Id": 1, "Job": 2}, 8105, {}),
+    (
+        "MSR_Start_Measure",
+        {"RobotID": 1, "Piece_Name": "zcl", "Piece_SN": "ABC", "Qc_Mode": 2,
+         **{f"Custom_int{i}": 10 * i for i in range(1, 9)}},
+        8100,
+        {"MSR_Continuous_Mode": 1},
+    ),  # fmt: skip
+    ("MSR_Measure_Feature", {"RobotID": 1, "Index_Num": 7}, 8101, {}),
+    ("MSR_End_Measure", {"Robot_ID": 1}, 8102,
+     {"Judge": 0, "Failed_Count1": 1, "Failed_Count2": 2, "Failed_Count3": 3}),  # fmt: skip
+    ("MSR_View_Piece_Data", {"Robot_Id": 1, "Piece_Sn": "ABC"}, 8004, {}),
+]
+
+
+def events(conn: Connection) -> list[object]:
+    """Every event available now, up to NEED_DATA (bounded)."""
+    out: list[object] = []
+    for _ in range(100):
+        event = conn.next_event()
+        if event is NEED_DATA:
+            return out
+        out.append(event)
+        if isinstance(event, ConnectionClosed):
+            return out
+    raise AssertionError("more than 100 events from one feed")
+
+
+def feed_split(conn: Connection, data: bytes, cut: int) -> list[object]:
+    out: list[object] = []
+    for part in (data[:cut], data[cut:]):
+        if part:  # b"" would mean "the peer closed"
+            conn.receive_data(part)
+            out += events(conn)
+    return out
+
+
+def as_received(data: bytes, cut: int) -> bytes:
+    """The record's raw bytes: all of them, but when CR LF arrives split, the CR ends
+    the record (CR alone is an end string) and the LF comes after it."""
+    return data[:-1] if cut == len(data) - 1 and data.endswith(b"\r\n") else data
+
+
+@pytest.mark.parametrize(("routine", "args", "status", "outputs"), CYCLE,
+                         ids=[c[0] for c in CYCLE])  # fmt: skip
+def test_a_round_trip_split_at_every_byte(
+    routine: str, args: dict[str, object], status: int, outputs: dict[str, object]
+) -> None:
+    probe = Connection(Role.ROBOT)
+    request_bytes = probe.send(probe.request(routine, args))
+    codec = default_codec()
+    reply_bytes = codec.encode_reply(routine, status, outputs)
+    for cut in range(len(request_bytes) + 1):
+        robot, server = Connection(Role.ROBOT), Connection(Role.SERVER)
+        assert robot.send(robot.request(routine, args)) == request_bytes
+        assert robot.outstanding == routine and not robot.reusable
+        (request,) = feed_split(server, request_bytes, cut)
+        assert isinstance(request, Request) and request.routine == routine
+        assert request.raw == as_received(request_bytes, cut)
+        assert {n: request.args[n] for n in args} == args
+        for reply_cut in range(len(reply_bytes) + 1):
+            robot2 = Connection(Role.ROBOT)
+            robot2.send(robot2.request(routine, args))
+            sent = server.send(Reply(routine, request.code, status, outputs, status == 0))
+            assert sent == reply_bytes
+            (reply,) = feed_split(robot2, sent, reply_cut)
+            assert isinstance(reply, Reply)
+            assert (reply.routine, reply.status) == (routine, status)
+            assert reply.raw == as_received(reply_bytes, reply_cut)
+            if reply.ok:
+                assert {n: reply.outputs[n] for n in outputs} == outputs
+            assert robot2.reusable and robot2.outstanding is None
+
+
+def test_one_byte_at_a_time_with_nul_padding_and_split_crlf() -> None:
+    robot = Connection(Role.ROBOT)
+    robot.send(robot.request("MSR_Measure_Feature", {"RobotID": 1, "Index_Num": 1}))
+    stream = b"\x00\x00802,8101\r\n"
+    seen: list[object] = []
+    for byte in stream:
+        robot.receive_data(bytes([byte]))
+        seen += events(robot)
+    # CR alone is an end string: the reply ends at the CR; the LF that follows is
+    # part of no record and is dropped, so the connection stays reusable.
+    assert len(seen) == 1 and isinstance(seen[0], Reply)
+    assert seen[0].raw == stream[:-1] and seen[0].ok
+    assert robot.reusable and robot.pending == 0
+
+
+def test_server_takes_pipelined_requests_and_keeps_going_after_a_bad_one() -> None:
+    server = Connection(Role.SERVER)
+    server.receive_data(b"802,1,1\r\n802,1,0\r\n999,1\r\n803,1\r\n")
+    first = server.next_event()
+    assert isinstance(first, Request) and first.args["Index_Num"] == 1
+    with pytest.raises(RequestError) as bad:
+        server.next_event()
+    assert (bad.value.echo, bad.value.status, bad.value.routine) == ("802", 8002, "MSR_Measure_Feature")
+    assert bad.value.raw == b"802,1,0\r\n"
+    assert server.send(Refusal(bad.value.echo, bad.value.status)) == b"802,8002\r\n"
+    with pytest.raises(RequestError) as unknown:
+        server.next_event()
+    assert (unknown.value.echo, unknown.value.routine) == ("999", None)
+    last = server.next_event()
+    assert isinstance(last, Request) and last.routine == "MSR_End_Measure"
+    assert server.next_event() is NEED_DATA
+    server.receive_data(b"")
+    assert isinstance(server.next_event(), ConnectionClosed)
+
+
+def test_a_non_numeric_head_is_echoed_as_0() -> None:
+    server = Connection(Role.SERVER)
+    server.receive_data(b"HELLO,1\r\n")
+    with pytest.raises(RequestError) as bad:
+        server.next_event()
+    assert server.send(Refusal(bad.value.echo, bad.value.status)) == b"0,8002\r\n"
+
+
+def test_robot_refuses_a_second_request_while_one_is_outstanding() -> None:
+    robot = Connection(Role.ROBOT)
+    robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+    with pytest.raises(LocalProtocolError, match="still unanswered"):
+        robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+
+
+def test_invalid_arguments_are_refused_before_any_byte() -> None:
+    robot = Connection(Role.ROBOT)
+    with pytest.raises(InvalidArgument):
+        robot.request("MSR_Measure_Feature", {"RobotID": 100, "Index_Num": 1})
+    assert robot.outstanding is None and robot.reusable
+
+
+def test_bytes_before_the_request_make_the_send_fail_and_nothing_goes_out() -> None:
+    robot = Connection(Role.ROBOT)
+    robot.receive_data(b"803,8102,0,5,5,5\r\n")  # a banner, or a stale reply
+    with pytest.raises(RemoteProtocolError, match="before any request was sent") as error:
+        robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+    assert error.value.raw == b"803,8102,0,5,5,5\r\n"
+    assert not robot.reusable
+
+
+@pytest.mark.parametrize(
+    ("reply", "why"),
+    [
+        (b"803,-99\r\n", "robot-side only"),
+        (b"803,8100\r\n", "the success code of MSR_Start_Measure"),
+        (b"802,8102,1,0,0,0\r\n", "echoes command '802'"),
+        (b"803,8102,1,0\r\n", "carries 2 output field"),
+    ],
+)
+def test_replies_the_robot_must_not_believe(reply: bytes, why: str) -> None:
+    robot = Connection(Role.ROBOT)
+    robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+    robot.receive_data(reply)
+    with pytest.raises(RemoteProtocolError, match=why) as error:
+        robot.next_event()
+    assert error.value.raw == reply and not robot.reusable
+
+
+def test_an_unknown_error_status_is_passed_through() -> None:
+    robot = Connection(Role.ROBOT)
+    robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+    robot.receive_data(b"803,8999\r\n")
+    reply = robot.next_event()
+    assert isinstance(reply, Reply) and (reply.status, reply.ok) == (8999, False)
+    assert reply.outputs["Judge"] == 0
+
+
+def test_a_second_reply_makes_the_connection_unusable_for_the_next_request() -> None:
+    robot = Connection(Role.ROBOT)
+    robot.send(robot.request("MSR_SW_PROJ", {"Robot_Id": 1, "Job": 1}))
+    robot.receive_data(b"800,8105\r\n800,8105\r\n")
+    assert isinstance(robot.next_event(), Reply)
+    assert not robot.reusable and robot.pending == len(b"800,8105\r\n")
+    with pytest.raises(RemoteProtocolError, match="no request outstanding"):
+        robot.next_event()
+
+
+def test_peer_closing_mid_record_and_over_the_limit_are_partial_remote_errors() -> None:
+    robot = Connection(Role.ROBOT, limit=16)
+    robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+    robot.receive_data(b"803,8102,1")
+    assert robot.next_event() is NEED_DATA
+    robot.receive_data(b"")
+    with pytest.raises(RemoteProtocolError, match="middle of a record") as cut:
+        robot.next_event()
+    assert cut.value.partial and cut.value.raw == b"803,8102,1"
+    big = Connection(Role.ROBOT, limit=16)
+    big.send(big.request("MSR_End_Measure", {"Robot_ID": 1}))
+    with pytest.raises(RemoteProtocolError, match="BUFFSIZE limit 16") as over:
+        big.receive_data(b"8" * 17)
+    assert over.value.partial and over.value.raw == b"8" * 17 and not big.reusable
+
+
+def test_clean_close_after_the_reply() -> None:
+    robot = Connection(Role.ROBOT)
+    robot.send(robot.request("MSR_SW_PROJ", {"Robot_Id": 1, "Job": 1}))
+    robot.receive_data(b"800,8105\r\n")
+    robot.receive_data(b"")
+    assert [type(e) for e in events(robot)] == [Reply, ConnectionClosed]
+    assert robot.closed and not robot.reusable
+
+
+def test_a_relay_decodes_pipelined_replies_in_order_and_unknown_ones_by_code() -> None:
+    relay = Connection(Role.ROBOT, relay=True)
+    relay.expect("MSR_Measure_Feature")
+    relay.expect(None)  # a request that did not decode
+    relay.receive_data(b"802,8101\r\n803,8102,1,0,0,0\r\n")
+    first, second = events(relay)
+    assert isinstance(first, Reply) and first.routine == "MSR_Measure_Feature"
+    assert isinstance(second, Reply) and second.routine == "MSR_End_Measure"
+    with pytest.raises(LocalProtocolError):
+        Connection(Role.ROBOT).expect("MSR_SW_PROJ")
+
+
+def test_a_profile_changes_both_sides_alike() -> None:
+    profile = profile_from_mapping(
+        {"request_terminator": "\r", "reply_terminator": "\n",
+         "commands": {"MSR_End_Measure": {"reply": ["Failed_Count3", "Judge"]}}}
+    )  # fmt: skip
+    robot = Connection(Role.ROBOT, profile, eos=(b"\n",))
+    server = Connection(Role.SERVER, profile, eos=(b"\r",))
+    data = robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 4}))
+    assert data == b"803,4\r"
+    server.receive_data(data)
+    request = server.next_event()
+    assert isinstance(request, Request)
+    sent = server.send(Reply("MSR_End_Measure", 803, 8102, {"Judge": 1, "Failed_Count3": 9}, True))
+    assert sent == b"803,8102,9,1\n"
+    robot.receive_data(sent)
+    reply = robot.next_event()
+    assert isinstance(reply, Reply) and (reply.outputs["Judge"], reply.outputs["Failed_Count3"]) == (1, 9)
+
+
+def test_roles_refuse_the_other_sides_events() -> None:
+    server = Connection(Role.SERVER)
+    with pytest.raises(LocalProtocolError):
+        server.send(default_codec().request("MSR_SW_PROJ", {"Robot_Id": 1, "Job": 1}))
+    robot = Connection(Role.ROBOT)
+    with pytest.raises(LocalProtocolError):
+        robot.send(Refusal("800", 8002))
