@@ -22,14 +22,23 @@ CYCLE: list[tuple[str, dict[str, object], int, dict[str, object]]] = [
     ("MSR_SW_PROJ", {"Robot_Id": 1, "Job": 2}, 8105, {}),
     (
         "MSR_Start_Measure",
-        {"RobotID": 1, "Piece_Name": "zcl", "Piece_SN": "ABC", "Qc_Mode": 2,
-         **{f"Custom_int{i}": 10 * i for i in range(1, 9)}},
+        {
+            "RobotID": 1,
+            "Piece_Name": "zcl",
+            "Piece_SN": "ABC",
+            "Qc_Mode": 2,
+            **{f"Custom_int{i}": 10 * i for i in range(1, 9)},
+        },
         8100,
         {"MSR_Continuous_Mode": 1},
-    ),  # fmt: skip
+    ),
     ("MSR_Measure_Feature", {"RobotID": 1, "Index_Num": 7}, 8101, {}),
-    ("MSR_End_Measure", {"Robot_ID": 1}, 8102,
-     {"Judge": 0, "Failed_Count1": 1, "Failed_Count2": 2, "Failed_Count3": 3}),  # fmt: skip
+    (
+        "MSR_End_Measure",
+        {"Robot_ID": 1},
+        8102,
+        {"Judge": 0, "Failed_Count1": 1, "Failed_Count2": 2, "Failed_Count3": 3},
+    ),
     ("MSR_View_Piece_Data", {"Robot_Id": 1, "Piece_Sn": "ABC"}, 8004, {}),
 ]
 
@@ -115,7 +124,8 @@ def test_server_takes_pipelined_requests_and_keeps_going_after_a_bad_one() -> No
     assert isinstance(first, Request) and first.args["Index_Num"] == 1
     with pytest.raises(RequestError) as bad:
         server.next_event()
-    assert (bad.value.echo, bad.value.status, bad.value.routine) == ("802", 8002, "MSR_Measure_Feature")
+    assert (bad.value.echo, bad.value.status) == ("802", 8002)
+    assert bad.value.routine == "MSR_Measure_Feature"
     assert bad.value.raw == b"802,1,0\r\n"
     assert server.send(Refusal(bad.value.echo, bad.value.status)) == b"802,8002\r\n"
     with pytest.raises(RequestError) as unknown:
@@ -249,7 +259,8 @@ def test_a_profile_changes_both_sides_alike() -> None:
     assert sent == b"803,8102,9,1\n"
     robot.receive_data(sent)
     reply = robot.next_event()
-    assert isinstance(reply, Reply) and (reply.outputs["Judge"], reply.outputs["Failed_Count3"]) == (1, 9)
+    assert isinstance(reply, Reply)
+    assert (reply.outputs["Judge"], reply.outputs["Failed_Count3"]) == (1, 9)
 
 
 def test_roles_refuse_the_other_sides_events() -> None:
