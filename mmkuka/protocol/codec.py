@@ -19,7 +19,7 @@ import attrs
 from mmkuka._errors import InvalidArgument, LocalProtocolError, ProtocolError
 from mmkuka._status import Status
 from mmkuka.protocol._fields import KRL_INT, Field, FieldError, FieldValue
-from mmkuka.protocol.profile import DEFAULT_PROFILE, CommandProfile, WireProfile
+from mmkuka.protocol.profile import DEFAULT_PROFILE, CommandProfile, WireProfile, reply_field
 
 __all__ = ["Reply", "Request", "RequestError", "WireCodec", "default_codec"]
 
@@ -112,7 +112,7 @@ class WireCodec:
                 code_text=str(command.code),
                 params=spec.params,
                 request=tuple((n, spec.params[n]) for n in command.request),
-                reply=tuple((n, spec.outputs[n]) for n in command.reply),
+                reply=tuple((n, reply_field(spec, n)) for n in command.reply),
                 zero_outputs=MappingProxyType({n: fl.default for n, fl in spec.outputs.items()}),
                 default_args=MappingProxyType({n: fl.default for n, fl in spec.params.items()}),
                 param_names=frozenset(spec.params),
@@ -217,9 +217,11 @@ class WireCodec:
         outputs = dict(plan.zero_outputs)
         for (name, fl), text in zip(plan.reply, values, strict=True):
             try:
-                outputs[name] = fl.parse(text)
+                value = fl.parse(text)
             except FieldError as exc:
                 raise ProtocolError(f"reply {record[:80]!r}: output {name}: {exc}") from None
+            if name in outputs:  # an unnamed field (profile.UNNAMED_FIELDS) is checked, not kept
+                outputs[name] = value
         return Reply(command.routine, command.code, status, MappingProxyType(outputs), True)
 
     # -- server side --------------------------------------------------------------

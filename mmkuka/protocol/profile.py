@@ -17,7 +17,7 @@ from typing import Any
 
 import attrs
 
-from mmkuka._errors import ConfigError
+from mmkuka._errors import ConfigError, InvalidArgument
 from mmkuka._toml import read_toml
 from mmkuka.protocol import _fields as f
 
@@ -29,9 +29,11 @@ __all__ = [
     "DEFAULT_PROFILE",
     "CommandProfile",
     "CommandSpec",
+    "UNNAMED_FIELDS",
     "WireProfile",
     "load_profile",
     "profile_from_mapping",
+    "reply_field",
 ]
 
 
@@ -194,7 +196,8 @@ class WireProfile:
                 f"success = {command.success}",
                 f"# request fields available: {', '.join(spec.params)}",
                 f"request = [{', '.join(_quote(n) for n in command.request)}]",
-                f"# reply outputs available: {', '.join(spec.outputs) or '(none)'}",
+                f"# reply outputs available: {', '.join(spec.outputs) or '(none)'}"
+                f"; unnamed fields: {', '.join(UNNAMED_FIELDS)}",
                 f"reply = [{', '.join(_quote(n) for n in command.reply)}]",
             ]
         return "\n".join(lines) + "\n"
@@ -206,6 +209,59 @@ def _escape(data: bytes) -> str:
 
 def _quote(name: str) -> str:
     return f'"{name}"'
+
+
+# -- unnamed reply fields ---------------------------------------------------------------
+# A real cell's reply may carry a field no KRL output reads (e.g. a second field after
+# 801's Continuous_Mode). `reply` lists such a field by its kind; the client checks it
+# against the kind and drops it, the emulator writes the kind's zero (0, 0.000000, "").
+
+
+@attrs.frozen
+class _AnyText(f.Field):
+    """Any field text: an unnamed reply field that is neither an integer nor a number."""
+
+    def validate(self, name: str, value: object) -> str:
+        if not isinstance(value, str):
+            raise InvalidArgument(name, value, f"must be a str, {self.rule}")
+        return str.__str__(value)
+
+    def parse(self, text: str) -> str:
+        return text
+
+    def format(self, value: f.FieldValue) -> str:
+        return str(value)
+
+    @property
+    def default(self) -> str:
+        return ""
+
+
+UNNAMED_FIELDS: Mapping[str, f.Field] = MappingProxyType(
+    {
+        "_int": f.KRL_INT,
+        "_float": f.REAL,
+        "_text": _AnyText("any text (an unnamed field)"),
+    }
+)
+"""Names usable in a command's ``reply`` for a field no KRL output reads, by kind.
+
+Unlike output names they may be listed more than once.
+"""
+
+
+def reply_field(spec: CommandSpec, name: str) -> f.Field:
+    """The rule of a ``reply`` entry: one of ``spec``'s outputs, or an unnamed kind."""
+    unnamed = UNNAMED_FIELDS.get(name)
+    return unnamed if unnamed is not None else spec.outputs[name]
+
+
+def _reply_names(value: object, spec: CommandSpec, where: str) -> tuple[str, ...]:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"{where}: must be a list of reply output names")
+    named = [name for name in value if name not in UNNAMED_FIELDS]
+    _names(named, {**spec.outputs, **UNNAMED_FIELDS}, where, "reply output")
+    return tuple(value)
 
 
 _DEFAULT_CODES = {
@@ -299,7 +355,7 @@ def profile_from_mapping(
             _names(table["request"], spec.params, f"{where} request", "request field")
             if "request" in table
             else current.request,
-            _names(table["reply"], spec.outputs, f"{where} reply", "reply output")
+            _reply_names(table["reply"], spec, f"{where} reply")
             if "reply" in table
             else current.reply,
         )
