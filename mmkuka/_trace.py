@@ -47,8 +47,10 @@ import json
 import logging
 import os
 import threading
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import IO, Any
+from collections.abc import Callable, Hashable, Iterator, Mapping, Sequence
+from typing import IO, Any, Generic, TypeVar
+
+import attrs
 
 from mmkuka._errors import MmkukaError, ProtocolError
 from mmkuka._status import describe
@@ -62,7 +64,10 @@ __all__ = [
     "MAX_TRACE_LINE",
     "RECORD_DIRECTIONS",
     "ClientTracer",
+    "RecordEnds",
+    "SettledRecord",
     "TraceFormatError",
+    "TraceProblem",
     "TraceWriter",
     "WireTracer",
     "client_tracer",
@@ -73,6 +78,7 @@ __all__ = [
     "make_record",
     "now",
     "read_trace",
+    "scan_trace",
     "show_bytes",
     "tee_observer",
 ]
@@ -272,6 +278,7 @@ def iter_trace(
     and ``raw``/``record`` only characters up to U+00FF. Unknown keys are allowed.
     Bytes that are not UTF-8 are read as U+FFFD. Blank lines are skipped, and so is a
     truncated last line (no newline: a crash mid-write), as in :func:`read_trace`.
+    :func:`scan_trace` reads the same way but goes on past a bad line.
 
     Args:
         path: the trace file.
@@ -281,6 +288,48 @@ def iter_trace(
     Raises:
         TraceFormatError: a line is not JSON, not a trace record, or longer than
             ``max_line`` bytes; the message starts with ``FILE:LINE:``.
+        OSError: the file cannot be read.
+    """
+    for number, item in scan_trace(path, max_line=max_line):
+        if isinstance(item, TraceProblem):
+            if item.truncated:
+                return  # cut off by a crash mid-write
+            raise TraceFormatError(str(item))
+        yield number, item
+
+
+@attrs.frozen
+class TraceProblem:
+    """A line of a trace file that is not a trace record (see :func:`scan_trace`).
+
+    Attributes:
+        path: the file.
+        line: the line number (from 1).
+        reason: why it is not a record.
+        truncated: it is the last line and has no newline: what a crash mid-write
+            leaves (readers skip it).
+    """
+
+    path: str
+    line: int
+    reason: str
+    truncated: bool = False
+
+    def __str__(self) -> str:
+        return f"{self.path}:{self.line}: {self.reason}"
+
+
+def scan_trace(
+    path: str | os.PathLike[str], *, max_line: int = MAX_TRACE_LINE
+) -> Iterator[tuple[int, dict[str, Any] | TraceProblem]]:
+    """Yield ``(line number, record or problem)`` for every non-blank line of a trace.
+
+    Reads as :func:`iter_trace` does (streamed, at most ``max_line + 1`` bytes of a
+    line held at once), but a line that is not a trace record yields a
+    :class:`TraceProblem` and reading goes on with the next line. A truncated last
+    line yields a problem with ``truncated=True``.
+
+    Raises:
         OSError: the file cannot be read.
     """
     if max_line < 1:
@@ -294,26 +343,36 @@ def iter_trace(
                 return
             number += 1
             if not data.endswith(b"\n"):
-                if len(data) > max_line:
-                    raise TraceFormatError(
-                        f"{name}:{number}: line longer than {max_line} bytes; not a trace record"
-                    )
-                return  # cut off by a crash mid-write
+                if len(data) <= max_line:
+                    cut = f"last line cut off ({len(data)} bytes, no newline: a crash mid-write?)"
+                    yield number, TraceProblem(name, number, cut, truncated=True)
+                    return
+                yield (
+                    number,
+                    TraceProblem(
+                        name, number, f"line longer than {max_line} bytes; not a trace record"
+                    ),
+                )
+                while data and not data.endswith(b"\n"):  # skip the rest, a chunk at a time
+                    data = stream.readline(max_line + 1)
+                continue
             line = data.decode("utf-8", errors="replace")
             if not line.strip():
                 continue
-            try:
-                record = json.loads(line)
-            except RecursionError:
-                raise TraceFormatError(
-                    f"{name}:{number}: not a JSON trace record: nested too deeply"
-                ) from None
-            except ValueError as exc:  # JSONDecodeError, or an integer of 5000 digits
-                raise TraceFormatError(f"{name}:{number}: not a JSON trace record: {exc}") from None
-            problem = _check_record(record)
-            if problem is not None:
-                raise TraceFormatError(f"{name}:{number}: {problem}")
-            yield number, record
+            yield number, _parse_line(name, number, line)
+
+
+def _parse_line(name: str, number: int, line: str) -> dict[str, Any] | TraceProblem:
+    try:
+        record = json.loads(line)
+    except RecursionError:
+        return TraceProblem(name, number, "not a JSON trace record: nested too deeply")
+    except ValueError as exc:  # JSONDecodeError, or an integer of 5000 digits
+        return TraceProblem(name, number, f"not a JSON trace record: {exc}")
+    problem = _check_record(record)
+    if problem is not None:
+        return TraceProblem(name, number, problem)
+    return record  # type: ignore[no-any-return]  # _check_record: a dict
 
 
 # -- decoding -------------------------------------------------------------------------
@@ -358,6 +417,83 @@ def decode_record(
         "outputs": dict(reply.outputs) if reply.ok else {},
     }
     return decoded, None, reply.routine
+
+
+# -- record ends, as read back from a trace -------------------------------------------
+
+_T = TypeVar("_T")
+_EOL = b"\r\n"
+
+
+@attrs.frozen
+class SettledRecord(Generic[_T]):
+    """A trace record's own bytes, known once the next record of its stream is read.
+
+    Attributes:
+        item: what the caller attached to the record.
+        data: the record's bytes: its ``raw`` without an LF that completed the previous
+            record's CR, plus the LF that completed its own CR, if the next ``raw``
+            starts with one (a CR LF split across two segments, CR alone an end string).
+        terminator: the CR/LF bytes ``data`` ends with (empty: the writer kept none).
+        last: nothing followed on its stream (its connection closed, or the trace
+            ended), so a final CR may be the first half of a CR LF never seen.
+    """
+
+    item: _T
+    data: bytes
+    terminator: bytes
+    last: bool
+
+
+class RecordEnds(Generic[_T]):
+    """Settles the bytes of each record of a trace, one stream (connection and direction) at a time.
+
+    Sans-IO: :meth:`add` each request or reply record with its stream key (e.g.
+    ``(source, peer, conn, dir)``); it returns the records it could settle: the
+    previous one of that stream, whose end may continue in the new ``raw``. Call
+    :meth:`end` when a stream's connection closes and :meth:`finish` at the end.
+
+    Args:
+        max_open: most streams held unsettled; beyond that the oldest is settled as
+            ``last`` (memory stays bounded on a trace that never closes a connection).
+    """
+
+    def __init__(self, max_open: int = 65536) -> None:
+        self.max_open = max_open
+        self._open: dict[Hashable, tuple[_T, bytes]] = {}
+
+    def add(self, stream: Hashable, raw: bytes, item: _T) -> list[SettledRecord[_T]]:
+        """Add the next record of ``stream``; returns what is settled by it."""
+        out: list[SettledRecord[_T]] = []
+        previous = self._open.pop(stream, None)
+        if previous is not None:
+            before, data = previous
+            if data.endswith(b"\r") and raw.startswith(b"\n"):
+                data += b"\n"
+                raw = raw[1:]
+            out.append(self._settled(before, data, last=False))
+        elif len(self._open) >= self.max_open:
+            oldest = next(iter(self._open))
+            out.append(self._settled(*self._open.pop(oldest), last=True))
+        self._open[stream] = (item, raw)
+        return out
+
+    def end(self, *streams: Hashable) -> list[SettledRecord[_T]]:
+        """The given streams ended (their connection closed); settle their last records."""
+        out: list[SettledRecord[_T]] = []
+        for stream in streams:
+            held = self._open.pop(stream, None)
+            if held is not None:
+                out.append(self._settled(*held, last=True))
+        return out
+
+    def finish(self) -> list[SettledRecord[_T]]:
+        """The trace ended: settle every record still held."""
+        return self.end(*list(self._open))
+
+    @staticmethod
+    def _settled(item: _T, data: bytes, *, last: bool) -> SettledRecord[_T]:
+        return SettledRecord(item, data, data[len(data.rstrip(_EOL)) :], last)
 
 
 # -- framing chunks into records -------------------------------------------------------

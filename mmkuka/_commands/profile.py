@@ -17,7 +17,14 @@ from typing import Any
 import attrs
 
 from mmkuka._errors import ConfigError
-from mmkuka._trace import TraceFormatError, decode_record, iter_trace, show_bytes
+from mmkuka._trace import (
+    RecordEnds,
+    SettledRecord,
+    TraceFormatError,
+    decode_record,
+    iter_trace,
+    show_bytes,
+)
 from mmkuka.protocol.codec import WireCodec
 from mmkuka.protocol.profile import WireProfile, load_profile
 
@@ -84,30 +91,14 @@ class Finding:
     reason: str
 
 
-_EOL = b"\r\n"
-
-
-def _trailing(raw: bytes) -> bytes:
-    return raw[len(raw.rstrip(_EOL)) :]
-
-
-def _leading(raw: bytes) -> bytes:
-    return raw[: len(raw) - len(raw.lstrip(_EOL))]
-
-
 class _Pending:
-    """A record whose terminator is judged once the next record of its stream is seen.
-
-    A CR LF split across two segments, with CR alone an end string, leaves the LF at
-    the start of the next record's ``raw``; the terminator is CR plus that LF.
-    """
+    """A checked record waiting for its terminator (see :class:`RecordEnds`)."""
 
     def __init__(self, line: int, record: Mapping[str, Any], raw: bytes, reasons: list[str]):
         self.line = line
         self.record = record
         self.raw = raw
         self.reasons = reasons
-        self.terminator = _trailing(raw)
 
 
 def _show_terminator(data: bytes) -> str:
@@ -122,7 +113,7 @@ class _Checker:
         self.check_terminators = check_terminators
         # Per connection, the routines of requests not answered yet, oldest first.
         self.asked: dict[tuple[object, object], collections.deque[str | None]] = {}
-        self.pending: dict[tuple[object, object, str], _Pending] = {}
+        self.ends: RecordEnds[_Pending] = RecordEnds()
         self.findings: list[Finding] = []
         self.checked = 0
 
@@ -133,32 +124,27 @@ class _Checker:
             else self.profile.reply_terminator
         )
 
-    def settle(self, key: tuple[object, object, str], next_raw: bytes | None) -> None:
-        pending = self.pending.pop(key, None)
-        if pending is None:
-            return
-        terminator = pending.terminator
-        if next_raw is not None and terminator.endswith(b"\r"):
-            terminator += _leading(next_raw)[:1] if next_raw.startswith(b"\n") else b""
-        direction = key[2]
-        expected = self.expected(direction)
-        # A writer that kept no terminator in raw (raw == record) leaves nothing to check.
-        if self.check_terminators and terminator and terminator != expected:
-            name = f"{direction}_terminator"
-            pending.reasons.append(
-                f"ends with {_show_terminator(terminator)}, but the profile's {name} is "
-                f"{_show_terminator(expected)}"
-            )
-        if pending.reasons:
-            conn, reason = pending.record.get("conn"), "; ".join(pending.reasons)
-            self.findings.append(Finding(pending.line, conn, direction, pending.raw, reason))
+    def settle(self, settled: list[SettledRecord[_Pending]]) -> None:
+        for done in settled:
+            pending, terminator = done.item, done.terminator
+            direction = str(pending.record.get("dir"))
+            expected = self.expected(direction)
+            # A writer that kept no terminator in raw (raw == record) leaves nothing to check.
+            if self.check_terminators and terminator and terminator != expected:
+                name = f"{direction}_terminator"
+                pending.reasons.append(
+                    f"ends with {_show_terminator(terminator)}, but the profile's {name} is "
+                    f"{_show_terminator(expected)}"
+                )
+            if pending.reasons:
+                conn, reason = pending.record.get("conn"), "; ".join(pending.reasons)
+                self.findings.append(Finding(pending.line, conn, direction, pending.raw, reason))
 
     def feed(self, line: int, record: Mapping[str, Any]) -> None:
         direction = record.get("dir")
         stream = (record.get("source"), record.get("conn"))
         if direction in ("open", "close"):
-            for d in ("request", "reply"):
-                self.settle((*stream, d), None)
+            self.settle(self.ends.end((*stream, "request"), (*stream, "reply")))
             self.asked.pop(stream, None)
             return
         if direction not in ("request", "reply"):
@@ -171,8 +157,6 @@ class _Checker:
             if text is not None
             else raw.strip(b" \t\r\n\x00")
         )
-        key = (*stream, direction)
-        self.settle(key, raw)
         reasons: list[str] = []
         if record.get("partial"):
             # Cut off when recorded: the connection closed mid-record, or over BUFFSIZE.
@@ -187,11 +171,11 @@ class _Checker:
                 decoded, error, _ = decode_record(self.codec, "reply", body, routine)
             if decoded is None:
                 reasons.append(error or "does not decode")
-        self.pending[key] = _Pending(line, record, raw or body, reasons)
+        pending = _Pending(line, record, raw or body, reasons)
+        self.settle(self.ends.add((*stream, direction), raw or body, pending))
 
     def finish(self) -> list[Finding]:
-        for key in list(self.pending):
-            self.settle(key, None)
+        self.settle(self.ends.finish())
         return sorted(self.findings, key=lambda f: f.line)
 
 

@@ -27,9 +27,9 @@ MAX_PROFILE_BYTES = 1 << 20
 __all__ = [
     "COMMANDS",
     "DEFAULT_PROFILE",
+    "UNNAMED_FIELDS",
     "CommandProfile",
     "CommandSpec",
-    "UNNAMED_FIELDS",
     "WireProfile",
     "load_profile",
     "profile_from_mapping",
