@@ -76,6 +76,7 @@ __all__ = [
     "gist",
     "iter_trace",
     "make_record",
+    "name_terminator",
     "now",
     "read_trace",
     "scan_trace",
@@ -816,6 +817,12 @@ def show_bytes(data: bytes) -> str:
         else:
             out.append(f"\\x{byte:02x}")
     return "".join(out)
+
+
+def name_terminator(data: bytes) -> str:
+    """Terminator bytes by name: ``"CR LF"``, ``"CR"``, ``"LF"`` (others in hex)."""
+    names = {13: "CR", 10: "LF"}
+    return " ".join(names.get(b, f"0x{b:02x}") for b in data) or "nothing"
 
 
 def _clock(ts: object) -> str:

@@ -1,9 +1,11 @@
-"""``mmkuka profile``: show the active wire profile, or check a trace against one.
+"""``mmkuka profile``: show the wire profile, check a trace against one, or learn one.
 
 ``show`` prints the profile as the TOML file a user edits (it loads back unchanged).
 ``check`` replays every request and reply record of a trace (client, proxy or emulator)
 against a profile and lists each record that does not decode, with the reason, so an
-edited profile can be confirmed against what a real server sent.
+edited profile can be confirmed against what a real server sent. ``learn`` writes a
+profile from traces, every value commented with its evidence
+(:mod:`mmkuka.protocol.learn`).
 """
 
 from __future__ import annotations
@@ -16,16 +18,20 @@ from typing import Any
 
 import attrs
 
-from mmkuka._errors import ConfigError
+from mmkuka._errors import ConfigError, InvalidArgument
 from mmkuka._trace import (
     RecordEnds,
     SettledRecord,
     TraceFormatError,
+    TraceProblem,
     decode_record,
     iter_trace,
+    name_terminator,
+    scan_trace,
     show_bytes,
 )
 from mmkuka.protocol.codec import WireCodec
+from mmkuka.protocol.learn import Learner, parse_map
 from mmkuka.protocol.profile import WireProfile, load_profile
 
 __all__ = ["Finding", "check_trace", "register", "run"]
@@ -38,18 +44,31 @@ check: what is checked per record
            connection (it must echo that command), and ends with reply_terminator
   --ignore-terminators skips the terminator checks.
 
+learn: what is learned (the rest is kept from --profile, default the built-in one)
+  per command  request field count and kinds; success reply output count and kinds
+               (an output no KRL routine reads is written as _int, _float or _text)
+  terminators  request_terminator and reply_terminator, from the raw bytes
+  noted only   statuses seen, error replies, NUL padding, unanswered requests
+  A trace cannot tell which field is which output: CONFIRM marks it, and
+  --map OUTPUT=POSITION (e.g. --map Judge=4) says it. Conflicting evidence, or a
+  command never seen, keeps the base value and is said on stderr and in the file.
+
 exit status:
   show   0, or 2 for a bad profile file
   check  0 every record decodes, 1 some record does not, 2 unreadable trace or profile
          (a trace line that is not a trace record, or over 1 MiB, is named as FILE:LINE)
+  learn  0 the profile written fits every record; 1 written, but some evidence
+         conflicts or does not fit, or some lines are not trace records (skipped);
+         2 nothing written: unreadable trace, no request/reply records, bad --map,
+         bad --profile, or the output cannot be written
 """
 
 
 def register(subparsers: Any) -> None:
-    """Add the ``profile`` sub-command (``show``, ``check``) to ``subparsers``."""
+    """Add the ``profile`` sub-command (``show``, ``check``, ``learn``) to ``subparsers``."""
     parser = subparsers.add_parser(
         "profile",
-        help="show the wire profile as TOML, or check a trace against a profile",
+        help="show the wire profile as TOML, check a trace against it, or learn it from traces",
         description=(__doc__ or "").replace("``", ""),
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -70,6 +89,29 @@ def register(subparsers: Any) -> None:
         "--ignore-terminators", action="store_true", help="do not check record terminators"
     )
     check.set_defaults(func=run)
+    learn = actions.add_parser(
+        "learn",
+        help="write a wire profile learned from traces, with the evidence for each value",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    learn.add_argument(
+        "traces", metavar="TRACE.jsonl", nargs="+", help="JSON Lines traces (any source)"
+    )
+    learn.add_argument(
+        "-o", "--output", metavar="FILE", help="write the profile here (default: stdout)"
+    )
+    learn.add_argument(
+        "--map",
+        metavar="OUTPUT=POSITION",
+        action="append",
+        default=[],
+        help="put a reply output at a position (1 = first field after the status); repeatable",
+    )
+    learn.add_argument(
+        "--profile", metavar="FILE", help="base profile: what is not learned is kept from it"
+    )
+    learn.set_defaults(func=run)
 
 
 @attrs.frozen
@@ -101,11 +143,6 @@ class _Pending:
         self.reasons = reasons
 
 
-def _show_terminator(data: bytes) -> str:
-    names = {13: "CR", 10: "LF"}
-    return " ".join(names.get(b, f"0x{b:02x}") for b in data) or "nothing"
-
-
 class _Checker:
     def __init__(self, profile: WireProfile, check_terminators: bool) -> None:
         self.profile = profile
@@ -133,8 +170,8 @@ class _Checker:
             if self.check_terminators and terminator and terminator != expected:
                 name = f"{direction}_terminator"
                 pending.reasons.append(
-                    f"ends with {_show_terminator(terminator)}, but the profile's {name} is "
-                    f"{_show_terminator(expected)}"
+                    f"ends with {name_terminator(terminator)}, but the profile's {name} is "
+                    f"{name_terminator(expected)}"
                 )
             if pending.reasons:
                 conn, reason = pending.record.get("conn"), "; ".join(pending.reasons)
@@ -198,13 +235,69 @@ def check_trace(
     return checker.checked, checker.finish()
 
 
+def _learn(args: argparse.Namespace, base: WireProfile) -> int:
+    prog = "mmkuka profile learn"
+    try:
+        maps = [parse_map(text) for text in args.map]
+    except InvalidArgument as exc:
+        print(f"{prog}: --map: {exc}", file=sys.stderr)
+        return 2
+    learner = Learner(base)
+    for path in args.traces:
+        try:
+            for line, item in scan_trace(path):
+                if isinstance(item, TraceProblem):
+                    learner.skip(item)
+                else:
+                    learner.feed(path, line, item)
+        except OSError as exc:
+            print(f"{prog}: cannot read {path}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+    try:
+        learned = learner.result(maps, source=args.output or "<stdout>")
+    except InvalidArgument as exc:
+        print(f"{prog}: --map: {exc}", file=sys.stderr)
+        return 2
+    for note in learned.notes:
+        if note.kind != "learned":
+            print(f"{prog}: {note}", file=sys.stderr)
+    if not learned.records:
+        print(f"{prog}: no request or reply records in {', '.join(args.traces)}", file=sys.stderr)
+        return 2
+    if args.output:
+        try:
+            with open(args.output, "w", encoding="utf-8") as stream:
+                stream.write(learned.text)
+        except OSError as exc:
+            print(f"{prog}: cannot write {args.output}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+    else:
+        sys.stdout.write(learned.text)
+    tally = collections.Counter(note.kind for note in learned.notes)
+    said = ", ".join(
+        f"{tally[kind]} {kind}"
+        for kind in ("confirm", "conflict", "misfit", "missing", "skipped")
+        if tally[kind]
+    )
+    where = f"wrote {args.output}" if args.output else "written to stdout"
+    verdict = "fits every record" if learned.fits else "does NOT fit every record"
+    print(
+        f"{prog}: {learned.records} record(s) from {len(args.traces)} trace(s); {where}; "
+        f"the profile {verdict}" + (f" ({said})" if said else ""),
+        file=sys.stderr,
+    )
+    return 0 if learned.fits else 1
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run ``mmkuka profile show|check``; returns the exit status (see the epilog)."""
+    """Run ``mmkuka profile show|check|learn``; returns the exit status (see the epilog)."""
     try:
         profile = load_profile(args.profile)
     except ConfigError as exc:
         print(f"mmkuka profile: {exc}", file=sys.stderr)
         return 2
+    if args.profile_action == "learn":
+        return _learn(args, profile)
     if args.profile_action == "show":
         sys.stdout.write(profile.to_toml())
         return 0
