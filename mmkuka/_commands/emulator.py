@@ -7,6 +7,10 @@ port when ``--port 0`` picks one), serves, and exits 0 after SIGINT or SIGTERM. 
 Binds 127.0.0.1 unless ``--host`` names another address; then it prints a warning on
 stderr before serving (the interface has no authentication). ``--history FILE`` keeps
 the finished parts across restarts (see :mod:`mmkuka.emulator._history`).
+``--replay TRACE`` answers the requests recorded in a trace with the recorded reply
+bytes and everything else with the state machine, and prints at the end which
+requests were replayed, which fell back and which recorded ones never came (see
+:mod:`mmkuka.emulator._replay`).
 """
 
 from __future__ import annotations
@@ -65,6 +69,13 @@ def register(subparsers: Any) -> None:
         "loaded at start, one fsynced line per closed task",
     )
     parser.add_argument(
+        "--replay",
+        metavar="TRACE",
+        action="append",
+        help="answer requests recorded in this trace (proxy, client or emulator) with the "
+        "recorded reply bytes, the rest with the state machine; repeatable",
+    )
+    parser.add_argument(
         "--idle-timeout",
         type=float,
         default=30.0,
@@ -93,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
             idle_timeout=args.idle_timeout,
             max_connections=args.max_connections,
             history_file=args.history,
+            replay=args.replay,
         )
     except (ConfigError, ValueError) as exc:
         print(f"mmkuka emulator: {exc}", file=sys.stderr)
@@ -129,6 +141,12 @@ def run(args: argparse.Namespace) -> int:
                 f"cell: {emulator.cell.source}; profile: {emulator.profile.source}; Ctrl-C to stop",
                 flush=True,
             )
+            if emulator.replay is not None:
+                book = emulator.replay
+                print(f"replaying {len(book.answers)} recorded answer(s) from {book.source}")
+                for note in book.notes:
+                    print(f"replay: {note}", file=sys.stderr)
+                sys.stdout.flush()
             # Wake up now and then: the signal handler runs in this thread between waits.
             while not stop.wait(0.25):
                 pass
@@ -139,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
             f"{len(emulator.history)} part(s) in the history)",
             flush=True,
         )
+        if emulator.replay is not None:
+            print("\n".join(emulator.replay.report().lines()), flush=True)
         return 0
     finally:
         for sig, handler in previous.items():

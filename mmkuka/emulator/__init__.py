@@ -16,6 +16,7 @@ or from a shell: ``mmkuka emulator --port 4000 --cell examples/cell.toml``.
 * :mod:`mmkuka.emulator._faults` — fault injection;
 * :mod:`mmkuka.emulator._calibration` — the 701 point list;
 * :mod:`mmkuka.emulator._history` — the history file (``history_file=``, ``--history``);
+* :mod:`mmkuka.emulator._replay` — replaying a captured trace (``replay=``, ``--replay``);
 * :mod:`mmkuka.emulator._server` — the asyncio server.
 """
 
@@ -30,6 +31,7 @@ from mmkuka.emulator._cell import (
     load_cell,
 )
 from mmkuka.emulator._faults import FAULT_KINDS, Fault, FaultPlan, fault_from_mapping
+from mmkuka.emulator._replay import ReplayBook, ReplayReport, load_replay
 from mmkuka.emulator._server import Emulator, RecordedExchange
 from mmkuka.emulator._state import CellState, ItemResult, PartRecord, TaskView
 
@@ -47,9 +49,12 @@ __all__ = [
     "PartRecord",
     "RandomDeviation",
     "RecordedExchange",
+    "ReplayBook",
+    "ReplayReport",
     "TaskView",
     "cell_from_mapping",
     "default_cell",
     "fault_from_mapping",
     "load_cell",
+    "load_replay",
 ]

@@ -36,7 +36,7 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Awaitable, Mapping
+from collections.abc import Awaitable, Mapping, Sequence
 from typing import Any, TypeVar
 
 import attrs
@@ -49,6 +49,7 @@ from mmkuka.emulator._calibration import CalibrationDriver, calibration_settings
 from mmkuka.emulator._cell import Cell, load_cell
 from mmkuka.emulator._faults import Fault, FaultPlan
 from mmkuka.emulator._history import HistoryFile
+from mmkuka.emulator._replay import ReplayBook, replay_book
 from mmkuka.emulator._state import PART_ID_PARAM, CellState, PartRecord, TaskView
 from mmkuka.protocol._fields import FieldValue
 from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer
@@ -165,6 +166,10 @@ class Emulator:
         history_file: a JSON Lines file keeping :attr:`history` across restarts:
             loaded here, appended (one line, fsynced) for every closed task before
             the reply is sent, locked while the emulator runs.
+        replay: trace path(s) or a :class:`~mmkuka.emulator._replay.ReplayBook`:
+            recorded requests are answered with the recorded reply bytes, the rest
+            by the state machine (see :mod:`mmkuka.emulator._replay`); the report
+            is :attr:`replay` ``.report()``, logged at :meth:`stop`.
 
     Use it as a context manager, or call :meth:`start` and :meth:`stop`::
 
@@ -194,6 +199,7 @@ class Emulator:
         max_exchanges: int = 100_000,
         max_history: int = 100_000,
         history_file: str | os.PathLike[str] | None = None,
+        replay: ReplayBook | str | os.PathLike[str] | Sequence[str] | None = None,
     ) -> None:
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port={port!r} must be an integer 0..65535")
@@ -219,6 +225,7 @@ class Emulator:
         self.calibration = CalibrationDriver(
             calibration_settings_from_toml(self.cell.calibration, self.cell.source)
         )
+        self.replay = replay_book(replay, self.profile)
         self.faults = FaultPlan()
         for fault in self.cell.faults:
             self.faults.add(fault)
@@ -364,6 +371,8 @@ class Emulator:
             thread.join(timeout)
             if thread.is_alive():  # pragma: no cover - only if a handler hangs
                 log.error("emulator thread did not stop within %.1f s", timeout)
+            if self.replay is not None:
+                self.replay.log_report()
         if self._writer is not None:
             self._writer.close()
         self._close_history()
@@ -472,6 +481,8 @@ class Emulator:
             if self.history_file is not None:
                 self.history_file.clear()
             self.calibration.reset()
+        if self.replay is not None:
+            self.replay.rewind()
         with self._exchanges_lock:
             self._exchanges.clear()
         self.faults.clear()
@@ -764,6 +775,8 @@ class Emulator:
         status: int | None = None
         if fault is None or fault.processes:
             reply, status = self._process(request, error)
+            if self.replay is not None:  # a recorded reply replaces the state machine's
+                reply, status = self.replay.answer(record, reply, status)
         delay = self.cell.delays.get(routine) if routine is not None else None
         if delay:
             await asyncio.sleep(delay)
