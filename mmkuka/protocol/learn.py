@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import collections
 import json
+import textwrap
 from collections.abc import Hashable, Iterable, Mapping, Sequence
 from typing import Any
 
@@ -76,7 +77,8 @@ MAX_FIELDS = 64
 MAX_STREAMS = 65536
 """Connections whose state is held at once (a trace that never closes one stays bounded)."""
 _MAX_CODES = 32  # distinct unknown command codes / statuses per command kept apart
-_SHOW = 100  # characters of an example line shown in a comment
+_SHOW = 60  # characters of an example line shown in a comment
+_WIDTH = 96  # of the comments in the TOML text
 _PADDING = b" \t\r\n\x00"
 
 Location = tuple[str, int]
@@ -610,6 +612,15 @@ def learn_profile(
 # -- writing the result ---------------------------------------------------------------
 
 
+def _comment(text: str) -> str:
+    """A TOML comment, wrapped (an example line is never broken)."""
+    lines = textwrap.wrap(
+        text, width=_WIDTH, initial_indent="# ", subsequent_indent="#   ",
+        break_long_words=False, break_on_hyphens=False,
+    )  # fmt: skip
+    return "\n".join(lines)
+
+
 def _toml(value: object) -> str:
     """A TOML value: JSON's strings and lists of strings are TOML's too."""
     return json.dumps(value)
@@ -654,7 +665,7 @@ class _Writer:
     def note(self, kind: str, part: str, message: str) -> str:
         """Record a note; returns the comment line for the TOML text."""
         self.notes.append(Note(kind, part, message))
-        return f"# {_TAGS[kind]}: {message}"
+        return _comment(f"{_TAGS[kind]}: {message}")
 
     def build(self) -> LearnedProfile:
         learner = self.learner
@@ -892,7 +903,7 @@ class _Writer:
         ]
         if seen.other_statuses.count:
             shown.append(f"other statuses in {seen.other_statuses.cite()}")
-        lines = [f"# statuses seen: {', '.join(shown)}"]
+        lines = [_comment(f"statuses seen: {', '.join(shown)}")]
         if base.success not in seen.replies:
             lines.append(
                 self.note(
@@ -1042,7 +1053,7 @@ class _Writer:
         lines = []
         if maps:
             mapped = ", ".join(f"{name}={pos}" for pos, name in sorted(maps.items()))
-            lines.append(f"# set by --map: {mapped}")
+            lines.append(_comment(f"set by --map: {mapped}"))
         says = []
         if len(reply) >= 2 and unmapped:
             says.append(
@@ -1058,7 +1069,7 @@ class _Writer:
             elif says:
                 says.append(text)
             else:
-                lines.append(f"# {text} (written by its kind)")
+                lines.append(_comment(f"{text} (written by its kind)"))
         if says:
             lines.append(
                 self.note("confirm", part, "; ".join(says) + "; set positions with --map OUTPUT=N")
@@ -1101,8 +1112,10 @@ class _Writer:
             if len(layouts.by_size) == 1 and not layouts.other.count:
                 ((size, layout),) = layouts.by_size.items()
                 lines.append(
-                    f"# status {status} ({describe(status)}): {size} output field(s) in "
-                    f"{layout.evidence.cite()}"
+                    _comment(
+                        f"status {status} ({describe(status)}): {size} output field(s) in "
+                        f"{layout.evidence.cite()}"
+                    )
                 )
             else:
                 lines.append(
