@@ -66,14 +66,21 @@ class RecordedAnswer:
     """One recorded request and the reply bytes the server sent to it.
 
     Attributes:
-        where: ``FILE:LINE`` of the recorded request.
+        path: the trace file.
+        line: the line of the recorded request in it.
         request: the request record (terminator and padding removed).
         reply: the reply's bytes exactly as recorded, terminator included.
     """
 
-    where: str
+    path: str
+    line: int
     request: bytes
     reply: bytes
+
+    @property
+    def where(self) -> str:
+        """``FILE:LINE`` of the recorded request."""
+        return f"{self.path}:{self.line}"
 
 
 @attrs.frozen
@@ -195,8 +202,12 @@ class ReplayBook:
     def rewind(self) -> None:
         """Back to the start: every recorded answer unused, the report empty."""
         queues: dict[Key, collections.deque[RecordedAnswer]] = {}
+        keys: dict[bytes, Key] = {}  # a capture repeats a few requests many times
         for answer in self.answers:
-            queues.setdefault(self.key(answer.request), collections.deque()).append(answer)
+            key = keys.get(answer.request)
+            if key is None:
+                key = keys[answer.request] = self.key(answer.request)
+            queues.setdefault(key, collections.deque()).append(answer)
         with self._lock:
             self._queues = queues
             self._used: dict[Key, int] = collections.Counter()
@@ -276,7 +287,8 @@ class ReplayBook:
 @attrs.frozen
 class _Asked:
     seq: int
-    where: str
+    path: str
+    line: int
     record: bytes
 
 
@@ -308,10 +320,15 @@ def load_replay(
     asked: dict[Hashable, collections.deque[_Asked]] = {}
     seq = 0
 
+    # One bytes object per distinct request or reply: a capture repeats a few of them
+    # many times, and a replay holds every recorded answer.
+    shared: dict[bytes, bytes] = {}
+
     def settle(done: Iterable[SettledRecord[_Asked]]) -> None:
         for settled in done:
             item = settled.item
-            found.append((item.seq, RecordedAnswer(item.where, item.record, settled.data)))
+            reply = shared.setdefault(settled.data, settled.data)
+            found.append((item.seq, RecordedAnswer(item.path, item.line, item.record, reply)))
             if len(found) > max_answers:
                 raise ConfigError(
                     f"{', '.join(names)}: more than {max_answers} recorded answers; "
@@ -347,7 +364,7 @@ def load_replay(
                 if direction == "request":
                     if not record.get("partial"):  # a request cut off was never executed
                         seq += 1
-                        queue.append(_Asked(seq, f"{name}:{line}", body))
+                        queue.append(_Asked(seq, name, line, shared.setdefault(body, body)))
                     continue
                 question = queue.popleft() if queue else None
                 if record.get("partial"):
