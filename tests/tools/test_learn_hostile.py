@@ -67,7 +67,7 @@ def test_a_truncated_last_line_is_said_and_the_rest_learned(
 ) -> None:
     lines = cycle_lines()
     path = write(tmp_path / "t.jsonl", [*lines, lines[1][:25]])  # kill -9 mid-write
-    code, out, err = learn_cli(capsys, str(path))
+    code, _, err = learn_cli(capsys, str(path))
     assert code == 0  # a crash mid-write is what a capture ends with: not held against it
     assert f"note: trace: {path}:13: last line cut off (25 bytes, no newline" in err
     assert "6 record(s) from 1 trace(s)" in err
@@ -196,8 +196,10 @@ def test_two_cells_in_one_file_conflict_with_the_lines_of_each(
     # field and LF replies.
     log = tmp_path / "mixed.jsonl"
     run_cell(log, DEFAULT_PROFILE)
-    other = profile_from_mapping({"reply_terminator": "\n", "commands": {"MSR_End_Measure": {
-        "reply": ["Judge", "Failed_Count1", "Failed_Count2", "Failed_Count3", "_int"]}}})  # fmt: skip
+    extra = ["Judge", "Failed_Count1", "Failed_Count2", "Failed_Count3", "_int"]
+    other = profile_from_mapping(
+        {"reply_terminator": "\n", "commands": {"MSR_End_Measure": {"reply": extra}}}
+    )
     run_cell(log, other)
     target = tmp_path / "p.toml"
     code, _, err = learn_cli(capsys, str(log), "-o", str(target))
