@@ -274,13 +274,9 @@ class ReplayBook:
             )
 
     def log_report(self) -> ReplayReport:
-        """Log the report (summary at INFO, or WARNING when anything did not replay)."""
+        """Log the report at INFO (the summary, then at most 20 lines per list)."""
         report = self.report()
-        lines = report.lines(limit=20)
-        level = (
-            logging.WARNING if report.fell_back_count or report.never_came_count else logging.INFO
-        )
-        log.log(level, "%s", "\n".join(lines))
+        log.info("%s", "\n".join(report.lines(limit=20)))
         return report
 
 

@@ -1057,8 +1057,8 @@ class _Writer:
         says = []
         if len(reply) >= 2 and unmapped:
             says.append(
-                "a trace cannot tell which field is which output: "
-                f"{', '.join(unmapped)} follow the base profile's order"
+                "a trace cannot tell which field is which output: kept in the base "
+                f"profile's order: {', '.join(unmapped)}"
             )
         if dropped:
             says.append(f"{', '.join(dropped)} found no field (the KRL routine reads them as 0)")
@@ -1089,8 +1089,14 @@ class _Writer:
             if pos < len(layout.broken) and name in layout.broken[pos]:
                 where, text = layout.broken[pos][name]
                 rule = base.spec.outputs[name].rule
+                fields = [
+                    str(p + 1)
+                    for p in range(len(reply))
+                    if p >= len(layout.broken) or name not in layout.broken[p]
+                ]
                 where_text = f"field {pos + 1} holds {text[:40]!r} at {_at(where)}"
-                bad.append(f"{where_text}, outside {name}'s rule ({rule})")
+                fits = f"field {' or '.join(fields)}" if fields else "no field"
+                bad.append(f"{where_text}, outside {name}'s rule ({rule}): {name} fits {fits}")
         if not bad:
             return []
         named = [n for n in reply if n not in UNNAMED_FIELDS]
@@ -1098,7 +1104,7 @@ class _Writer:
         if fit is None:
             hint = "no arrangement of these outputs fits every value"
         else:
-            hint = "a layout that fits every value: " + " ".join(
+            hint = "one layout that fits every value: " + " ".join(
                 f"--map {name}={pos + 1}" for name, pos in sorted(fit.items(), key=lambda i: i[1])
             )
         return [self.note("misfit", part, "; ".join(bad) + f"; {hint}")]

@@ -214,7 +214,6 @@ def test_recorded_requests_get_the_recorded_bytes_and_the_rest_the_state_machine
     assert "#1 800,1,1: replayed " + f"{path}:2" in messages
     assert "#4 802,1,2: fell back: not recorded (part 1)" in messages
     assert messages[-1].startswith("replay: 4 replayed, 2 fell back, 0 recorded request(s)")
-    assert caplog.records[-1].levelno == logging.WARNING  # something fell back
 
 
 def test_a_krl_bench_gets_what_the_real_cell_said(tmp_path: Path) -> None:

@@ -177,7 +177,7 @@ def test_the_803_layout_is_caught_and_the_fitting_map_named_without_a_map(
     assert not learned.fits
     [misfit] = [n for n in learned.notes if n.kind == "misfit"]
     assert misfit.part == "[commands.MSR_End_Measure] reply"
-    assert "outside Judge's rule (0 or 1)" in misfit.message
+    assert "outside Judge's rule (0 or 1): Judge fits field 4;" in misfit.message
     assert (
         "--map Failed_Count1=1 --map Failed_Count2=2 --map Failed_Count3=3 --map Judge=4"
         in misfit.message

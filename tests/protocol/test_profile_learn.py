@@ -188,8 +188,8 @@ def test_a_default_cell_learns_the_default_profile_with_its_evidence(tmp_path: P
     assert end.startswith(
         "learned: 8102 replies carry 4 field(s): int, int, int, int after the status, in 1 "
         f'record(s), e.g. {trace}:23 "803,8102,1,0,0,0" CONFIRM: a trace cannot tell which '
-        "field is which output: Judge=1, Failed_Count1=2, Failed_Count2=3, Failed_Count3=4 "
-        "follow the base profile's order"
+        "field is which output: kept in the base profile's order: Judge=1, Failed_Count1=2, "
+        "Failed_Count2=3, Failed_Count3=4"
     )
     # Statuses seen and error replies.
     feature = comments_above(text, "success = 8101")
@@ -308,9 +308,12 @@ def test_a_value_outside_an_outputs_rule_names_a_layout_that_fits(tmp_path: Path
     assert not learned.fits
     assert learned.profile == DEFAULT_PROFILE
     [misfit] = kinds(learned, "misfit")
-    assert f"field 1 holds '3' at {tmp_path / 't.jsonl'}:3, outside Judge's rule (0 or 1)" in misfit
+    assert (
+        f"field 1 holds '3' at {tmp_path / 't.jsonl'}:3, outside Judge's rule (0 or 1): "
+        "Judge fits field 4;"
+    ) in misfit
     assert misfit.endswith(
-        "a layout that fits every value: --map Failed_Count1=1 --map Failed_Count2=2 "
+        "one layout that fits every value: --map Failed_Count1=1 --map Failed_Count2=2 "
         "--map Failed_Count3=3 --map Judge=4"
     )
     fixed = learn(tmp_path / "t.jsonl", ["Judge=4"])
