@@ -79,12 +79,11 @@ MAX_STREAMS = 65536
 _MAX_CODES = 32  # distinct unknown command codes / statuses per command kept apart
 _SHOW = 60  # characters of an example line shown in a comment
 _WIDTH = 96  # of the comments in the TOML text
+_MAX_TERMINATOR = 4  # characters, the profile's limit
 _PADDING = b" \t\r\n\x00"
 
 Location = tuple[str, int]
 """``(trace file, line number)`` of a record."""
-
-_KIND_OF_UNNAMED = {"_int": "int", "_float": "float", "_text": "text"}
 
 
 def field_value(text: str) -> int | float | str:
@@ -249,7 +248,6 @@ class _Command:
 
 # -- notes and results ----------------------------------------------------------------
 
-NOTE_KINDS = ("learned", "confirm", "conflict", "misfit", "missing", "skipped", "info")
 _PROBLEMS = frozenset({"conflict", "misfit", "skipped"})
 _TAGS = {
     "learned": "learned",
@@ -418,10 +416,6 @@ class _Terminators:
             self.open_cr.add(where, settled.data)
         elif settled.terminator in self.ends or len(self.ends) < _MAX_CODES:
             self.ends.setdefault(settled.terminator, _Evidence()).add(where, settled.data)
-
-    @property
-    def count(self) -> int:
-        return sum(e.count for e in self.ends.values()) + self.open_cr.count
 
 
 class Learner:
@@ -780,7 +774,7 @@ class _Writer:
         plural = f"{direction}s" if direction == "request" else "replies"
         lines = [""]
         value = base
-        ends = {end: ev for end, ev in seen.ends.items()}
+        ends = seen.ends
         open_cr = seen.open_cr
         if not ends and not open_cr.count:
             why = f"no {direction} kept its terminator in the trace"
@@ -791,7 +785,18 @@ class _Writer:
             # A CR last on its connection agrees with CR, and with CR LF (its LF unseen).
             kinds = set(ends) or {b"\r"}
             compatible = not open_cr.count or kinds in ({b"\r"}, {b"\r\n"})
-            if len(kinds) == 1 and compatible:
+            if len(kinds) == 1 and len(next(iter(kinds))) > _MAX_TERMINATOR:
+                (end,) = kinds
+                lines.append(
+                    self.note(
+                        "misfit",
+                        key,
+                        f"{plural} end with {name_terminator(end)} ({ends[end].cite()}), longer "
+                        f"than a profile's {_MAX_TERMINATOR} characters: kept "
+                        f"{name_terminator(base)}",
+                    )
+                )
+            elif len(kinds) == 1 and compatible:
                 (value,) = kinds
                 parts = [f"{name_terminator(end)} in {ev.cite()}" for end, ev in ends.items()]
                 if open_cr.count:

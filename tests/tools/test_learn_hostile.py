@@ -10,21 +10,29 @@ RSS was the same as for a 20 MB one.
 from __future__ import annotations
 
 import json
+import sys
 import tracemalloc
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 import mmkuka
-from mmkuka import MM_Init_Socket
+from mmkuka import ConfigError, MM_Init_Socket
 from mmkuka._cli import main
 from mmkuka._trace import MAX_TRACE_LINE, make_record, scan_trace
-from mmkuka.emulator import Emulator
+from mmkuka.emulator import Emulator, load_replay
 from mmkuka.protocol import DEFAULT_PROFILE, profile_from_mapping
 from mmkuka.protocol import learn as learn_module
 from mmkuka.protocol.learn import Learner, learn_profile
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 TS = "2026-01-01T00:00:00.000000+00:00"
 CYCLE = [
@@ -269,6 +277,22 @@ def test_a_record_of_thousands_of_fields_and_of_many_lengths_stays_bounded(
     assert len(conflict) < 4000
 
 
+def test_a_terminator_no_profile_can_hold_is_refused_not_written(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rows = [rec(1, "open"), rec(1, "request", b"802,1,1\r\r\r\r\n"),
+            rec(1, "reply", b"802,8101\r\n"), rec(1, "close")]  # fmt: skip
+    path = write(tmp_path / "t.jsonl", [json.dumps(r) + "\n" for r in rows])
+    code, out, err = learn_cli(capsys, str(path))
+    assert code == 1
+    assert (
+        "DOES NOT FIT: request_terminator: requests end with CR CR CR CR LF (1 record(s), e.g."
+        in err
+    )
+    assert "longer than a profile's 4 characters: kept CR LF" in err
+    assert 'request_terminator = "\\r\\n"' in out
+
+
 def test_connections_that_never_close_do_not_grow_the_state(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -313,3 +337,49 @@ def test_a_large_trace_is_learned_in_bounded_memory(tmp_path: Path) -> None:
         tracemalloc.stop()
     assert learned.records == 2 * connections and learned.fits
     assert peak < size / 4, (peak, size)
+
+
+_WIRE = st.binary(max_size=40).map(lambda b: b.decode("latin-1"))
+_TEXT = st.sampled_from(["802,1,1", "803,8102,1,0,0,0", "801,8100,0,0", "701,7101", "8,", ","])
+_RAW = st.one_of(
+    _WIRE,
+    st.tuples(_TEXT, st.sampled_from(["\r\n", "\r", "\n", "\r\r\r\r\r", "", "\x00"])).map("".join),
+)
+_RECORD = st.fixed_dictionaries(
+    {
+        "dir": st.sampled_from(["request", "reply", "open", "close", "eof", "error"]),
+        "conn": st.integers(1, 3),
+        "raw": _RAW,
+    },
+    optional={
+        "record": st.one_of(st.none(), _TEXT, _WIRE),
+        "partial": st.booleans(),
+        "source": st.sampled_from(["proxy", "client"]),
+    },
+)
+
+
+@given(rows=st.lists(_RECORD, max_size=30))
+def test_any_records_learn_into_a_loadable_profile_and_never_raise(
+    rows: list[dict[str, Any]],
+) -> None:
+    learned = learn_profile(("t.jsonl", n, r) for n, r in enumerate(rows, start=1))
+    loaded = profile_from_mapping(tomllib.loads(learned.text), source="text")
+    assert loaded == learned.profile
+
+
+@given(rows=st.lists(_RECORD, max_size=30), requests=st.lists(_RAW, max_size=10))
+def test_any_records_replay_without_raising(
+    tmp_path_factory: pytest.TempPathFactory, rows: list[dict[str, Any]], requests: list[str]
+) -> None:
+    path = tmp_path_factory.mktemp("replay") / "t.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    try:
+        book = load_replay(path, DEFAULT_PROFILE)
+    except ConfigError as exc:
+        assert "no recorded request with a reply" in str(exc)
+        return
+    for request in requests:
+        reply, _ = book.answer(request.encode("latin-1"), b"fallback\r\n", 8101)
+        assert isinstance(reply, bytes)
+    assert book.report().replayed_count + book.report().fell_back_count == len(requests)
