@@ -7,7 +7,6 @@ the state machine, which sees every request either way. Loopback only, port 0.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import queue
@@ -18,41 +17,20 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import pytest
+from tracefiles import per_command, rec
+from tracefiles import write_trace as trace
 
 import mmkuka
 from mmkuka import ConfigError, MM_Init_Socket
-from mmkuka._trace import make_record
 from mmkuka.emulator import Emulator, ReplayBook, load_replay
 from mmkuka.emulator._replay import RecordedAnswer
 from mmkuka.protocol import DEFAULT_PROFILE, profile_from_mapping
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def rec(conn: int, direction: str, raw: bytes = b"", source: str = "proxy",
-        **extra: Any) -> dict[str, Any]:  # fmt: skip
-    record = make_record(source=source, conn=conn, peer=f"10.0.0.5:{50000 + conn}",
-                         direction=direction, raw=raw)  # fmt: skip
-    record.update(extra)
-    return record
-
-
-def trace(path: Path, rows: Sequence[dict[str, Any] | str]) -> Path:
-    path.write_text("".join((r if isinstance(r, str) else json.dumps(r)) + "\n" for r in rows))
-    return path
-
-
-def per_command(exchanges: Sequence[tuple[bytes, bytes]], first: int = 1) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
-    for n, (request, reply) in enumerate(exchanges, start=first):
-        rows += [rec(n, "open"), rec(n, "request", request), rec(n, "reply", reply),
-                 rec(n, "close")]  # fmt: skip
-    return rows
 
 
 def answer(where: int, request: bytes, reply: bytes) -> RecordedAnswer:

@@ -7,17 +7,17 @@ traces are in test_learn_roundtrip.py; hostile files in test_learn_hostile.py.
 
 from __future__ import annotations
 
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import pytest
+from tracefiles import Exchange, connection, per_command, write_trace
 
 from mmkuka import ConfigError, InvalidArgument, ProtocolError
 from mmkuka._cli import main
-from mmkuka._trace import make_record, scan_trace
+from mmkuka._trace import scan_trace
 from mmkuka.protocol import DEFAULT_PROFILE, WireCodec, load_profile, profile_from_mapping
 from mmkuka.protocol.learn import (
     LearnedProfile,
@@ -31,37 +31,6 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
-
-Exchange = tuple[bytes, bytes | None]  # (request raw, reply raw or None)
-
-
-def records(
-    conn: int, exchanges: Sequence[Exchange], *, peer: str = "10.0.0.5:50000", close: bool = True
-) -> list[dict[str, Any]]:
-    """One proxy connection: open, each request and its reply, close."""
-    out = [make_record(source="proxy", conn=conn, peer=peer, direction="open")]
-    for request, reply in exchanges:
-        out.append(make_record(source="proxy", conn=conn, peer=peer, direction="request",
-                               raw=request))  # fmt: skip
-        if reply is not None:
-            out.append(make_record(source="proxy", conn=conn, peer=peer, direction="reply",
-                                   raw=reply))  # fmt: skip
-    if close:
-        out.append(make_record(source="proxy", conn=conn, peer=peer, direction="close"))
-    return out
-
-
-def per_command(exchanges: Sequence[Exchange], first: int = 1) -> list[dict[str, Any]]:
-    """KUKA style: one connection per exchange."""
-    out: list[dict[str, Any]] = []
-    for n, exchange in enumerate(exchanges, start=first):
-        out += records(n, [exchange])
-    return out
-
-
-def write(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
-    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    return path
 
 
 def learn(path: Path, maps: Sequence[str] = (), **kwargs: Any) -> LearnedProfile:
@@ -159,7 +128,7 @@ def notes(learned: LearnedProfile, part: str) -> list[str]:
 
 
 def test_a_default_cell_learns_the_default_profile_with_its_evidence(tmp_path: Path) -> None:
-    trace = write(tmp_path / "cell.jsonl", per_command(CRLF_CYCLE))
+    trace = write_trace(tmp_path / "cell.jsonl", per_command(CRLF_CYCLE))
     learned = learn(trace)
     assert learned.fits and learned.records == 14
     assert learned.profile == DEFAULT_PROFILE
@@ -217,12 +186,12 @@ def write_text(path: Path, text: str) -> Path:
 def test_terminators_per_direction_a_split_cr_lf_and_nul_padding(tmp_path: Path) -> None:
     # A persistent connection: LF-only requests; replies end CR LF, one of them split
     # between CR and LF (the LF leads the next record's raw), one padded with NULs.
-    rows = records(1, [
+    rows = connection(1, [
         (b"802,1,1\n", b"802,8101\r"),
         (b"802,1,2\n", b"\n802,8101\r\n"),
         (b"803,1\n", b"\x00\x00803,8102,1,0,0,0\r\n"),
     ])  # fmt: skip
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert learned.profile.request_terminator == b"\n"
     assert learned.profile.reply_terminator == b"\r\n"
     assert learned.fits
@@ -243,7 +212,7 @@ def test_a_cr_last_on_its_connection_agrees_with_cr_and_cr_lf(
     tmp_path: Path, ends: list[bytes], learned_end: bytes
 ) -> None:
     rows = per_command([(b"802,1,1" + end, b"802,8101" + end) for end in ends])
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert learned.fits, kinds(learned, "conflict")
     assert learned.profile.request_terminator == learned_end
     assert learned.profile.reply_terminator == learned_end
@@ -252,7 +221,7 @@ def test_a_cr_last_on_its_connection_agrees_with_cr_and_cr_lf(
 def test_terminators_that_disagree_keep_the_base_and_say_so(tmp_path: Path) -> None:
     rows = per_command([(b"802,1,1\r\n", b"802,8101\r\n"), (b"802,1,1\n", b"802,8101\n"),
                         (b"802,1,1\r", b"802,8101\r")])  # fmt: skip
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert not learned.fits
     assert learned.profile.request_terminator == b"\r\n"  # the base
     conflicts = kinds(learned, "conflict")
@@ -265,7 +234,7 @@ def test_terminators_that_disagree_keep_the_base_and_say_so(tmp_path: Path) -> N
 def test_two_reply_lengths_for_one_status_is_a_conflict_naming_both(tmp_path: Path) -> None:
     rows = per_command([(b"803,1\r\n", b"803,8102,1,0,0,0\r\n")] * 3
                        + [(b"803,1\r\n", b"803,8102,1,0,0,0,9\r\n")] * 2)  # fmt: skip
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert not learned.fits
     assert learned.profile["MSR_End_Measure"] == DEFAULT_PROFILE["MSR_End_Measure"]
     [conflict] = kinds(learned, "conflict")
@@ -279,7 +248,7 @@ def test_an_extra_field_is_learned_by_kind_and_marked(tmp_path: Path) -> None:
     rows = per_command([(b"801,1,a,,1,0,0,0,0,0,0,0,0\r\n", b"801,8100,0,1.5\r\n"),
                         (b"801,1,a,,1,0,0,0,0,0,0,0,0\r\n", b"801,8100,1,2\r\n"),
                         (b"802,1,1\r\n", b"802,8101,OK\r\n")])  # fmt: skip
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert learned.fits
     assert learned.profile["MSR_Start_Measure"].reply == ("MSR_Continuous_Mode", "_float")
     assert learned.profile["MSR_Measure_Feature"].reply == ("_text",)
@@ -292,7 +261,7 @@ def test_an_extra_field_is_learned_by_kind_and_marked(tmp_path: Path) -> None:
 
 def test_fewer_fields_than_outputs_drop_the_last_and_say_so(tmp_path: Path) -> None:
     rows = per_command([(b"803,1\r\n", b"803,8102,1,0\r\n")])
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert learned.profile["MSR_End_Measure"].reply == ("Judge", "Failed_Count1")
     [confirm] = kinds(learned, "confirm")
     assert "Failed_Count2, Failed_Count3 found no field (the KRL routine reads them as 0)" in (
@@ -304,7 +273,7 @@ def test_a_value_outside_an_outputs_rule_names_a_layout_that_fits(tmp_path: Path
     rows = per_command(
         [(b"803,1\r\n", b"803,8102,3,2,2,0\r\n"), (b"803,1\r\n", b"803,8102,0,0,0,1\r\n")]
     )
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert not learned.fits
     assert learned.profile == DEFAULT_PROFILE
     [misfit] = kinds(learned, "misfit")
@@ -325,14 +294,14 @@ def test_a_value_outside_an_outputs_rule_names_a_layout_that_fits(tmp_path: Path
 
 def test_no_arrangement_fits_is_said(tmp_path: Path) -> None:
     rows = per_command([(b"803,1\r\n", b"803,8102,3,3,3,3\r\n")])
-    [misfit] = kinds(learn(write(tmp_path / "t.jsonl", rows)), "misfit")
+    [misfit] = kinds(learn(write_trace(tmp_path / "t.jsonl", rows)), "misfit")
     assert misfit.endswith("no arrangement of these outputs fits every value")
 
 
 def test_requests_that_the_base_cannot_read_do_not_fit(tmp_path: Path) -> None:
     rows = per_command([(b"802,1,1,0\r\n", b"802,8101\r\n"),  # a field too many
                         (b"801,1,zc-l,,1,0,0,0,0,0,0,0,0\r\n", b"801,8100,0\r\n")])  # fmt: skip
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert not learned.fits
     misfits = kinds(learned, "misfit")
     assert any(
@@ -350,7 +319,7 @@ def test_requests_that_the_base_cannot_read_do_not_fit(tmp_path: Path) -> None:
 def test_unknown_codes_wrong_echoes_and_bad_statuses_do_not_fit(tmp_path: Path) -> None:
     rows = per_command([(b"806,1\r\n", b"806,8101\r\n"), (b"802,1,1\r\n", b"803,8101\r\n"),
                         (b"805,1,A\r\n", b"805,OK\r\n")])  # fmt: skip
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     misfits = kinds(learned, "misfit")
     assert any("command code '806' is in no command of the profile: 2 record(s)" in m
                for m in misfits), misfits  # fmt: skip
@@ -362,7 +331,7 @@ def test_unknown_codes_wrong_echoes_and_bad_statuses_do_not_fit(tmp_path: Path) 
 def test_error_replies_of_varying_length_are_noted_not_held_against(tmp_path: Path) -> None:
     rows = per_command([(b"802,1,1\r\n", b"802,8005\r\n"), (b"802,1,1\r\n", b"802,8005,0\r\n"),
                         (b"802,1,1\r\n", b"802,8101\r\n")])  # fmt: skip
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert learned.fits
     [info] = [n for n in learned.notes if n.part == "[commands.MSR_Measure_Feature] status 8005"]
     assert (
@@ -372,7 +341,7 @@ def test_error_replies_of_varying_length_are_noted_not_held_against(tmp_path: Pa
 
 def test_a_success_status_never_seen_is_to_confirm(tmp_path: Path) -> None:
     rows = per_command([(b"802,1,1\r\n", b"802,8006\r\n")])
-    learned = learn(write(tmp_path / "t.jsonl", rows))
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows))
     assert learned.fits
     confirms = kinds(learned, "confirm")
     assert any("no reply with the success status 8101 seen" in c for c in confirms)
@@ -385,7 +354,7 @@ def test_a_base_profile_is_kept_where_nothing_is_learned(tmp_path: Path) -> None
         Path(__file__).resolve().parents[2] / "examples" / "profile_803_layout.toml"
     )
     rows = per_command([(b"802,1,1\r\n", b"802,8101\r\n")])
-    learned = learn(write(tmp_path / "t.jsonl", rows), base=base)
+    learned = learn(write_trace(tmp_path / "t.jsonl", rows), base=base)
     # 803 was not seen: the base's layout, written out (it is not the default).
     assert learned.profile["MSR_End_Measure"] == base["MSR_End_Measure"]
     assert "\n[commands.MSR_End_Measure]\ncode = 803\n" in learned.text
@@ -422,7 +391,9 @@ def test_parse_map_refuses_bad_forms(text: str, rule: str) -> None:
 
 
 def test_maps_that_collide_or_do_not_apply(tmp_path: Path) -> None:
-    trace = write(tmp_path / "t.jsonl", per_command([(b"803,1\r\n", b"803,8102,1,0,0,0\r\n")]))
+    trace = write_trace(
+        tmp_path / "t.jsonl", per_command([(b"803,1\r\n", b"803,8102,1,0,0,0\r\n")])
+    )
     with pytest.raises(InvalidArgument, match="Judge is mapped twice"):
         learn(trace, ["Judge=4", "Judge=1"])
     with pytest.raises(InvalidArgument, match="position 1 is already Judge"):
@@ -442,7 +413,7 @@ def test_maps_that_collide_or_do_not_apply(tmp_path: Path) -> None:
 def test_cli_writes_stdout_or_a_file_and_says_the_notes_on_stderr(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    trace = write(tmp_path / "cell.jsonl", per_command(CRLF_CYCLE))
+    trace = write_trace(tmp_path / "cell.jsonl", per_command(CRLF_CYCLE))
     assert main(["profile", "learn", str(trace)]) == 0
     out, err = capsys.readouterr()
     assert profile_from_mapping(tomllib.loads(out)) == DEFAULT_PROFILE
@@ -463,7 +434,9 @@ def test_cli_writes_stdout_or_a_file_and_says_the_notes_on_stderr(
 def test_cli_exit_1_when_the_evidence_does_not_fit(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    trace = write(tmp_path / "t.jsonl", per_command([(b"803,1\r\n", b"803,8102,3,1,1,0\r\n")]))
+    trace = write_trace(
+        tmp_path / "t.jsonl", per_command([(b"803,1\r\n", b"803,8102,3,1,1,0\r\n")])
+    )
     target = tmp_path / "p.toml"
     assert main(["profile", "learn", str(trace), "-o", str(target)]) == 1
     err = capsys.readouterr().err
@@ -490,7 +463,7 @@ def test_cli_usage_problems_exit_2_and_write_nothing(
     message: str,
 ) -> None:
     monkeypatch.chdir(tmp_path)
-    trace = write(tmp_path / "t.jsonl", per_command(CRLF_CYCLE))
+    trace = write_trace(tmp_path / "t.jsonl", per_command(CRLF_CYCLE))
     assert main(["profile", "learn", str(trace), *argv]) == 2
     out, err = capsys.readouterr()
     assert message in err and out == ""

@@ -19,11 +19,12 @@ from typing import Any
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from tracefiles import rec, write_trace
 
 import mmkuka
 from mmkuka import ConfigError, MM_Init_Socket
 from mmkuka._cli import main
-from mmkuka._trace import MAX_TRACE_LINE, make_record, scan_trace
+from mmkuka._trace import MAX_TRACE_LINE, scan_trace
 from mmkuka.emulator import Emulator, load_replay
 from mmkuka.protocol import DEFAULT_PROFILE, profile_from_mapping
 from mmkuka.protocol import learn as learn_module
@@ -34,19 +35,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-TS = "2026-01-01T00:00:00.000000+00:00"
 CYCLE = [
     (b"801,1,zcl,ABC,2,10,20,30,40,50,60,70,80\r\n", b"801,8100,0\r\n"),
     (b"802,1,1\r\n", b"802,8101\r\n"),
     (b"803,1\r\n", b"803,8102,1,0,0,0\r\n"),
 ]
-
-
-def rec(conn: int, direction: str, raw: bytes = b"", **extra: Any) -> dict[str, Any]:
-    record = make_record(source="proxy", conn=conn, peer=f"10.0.0.5:{50000 + conn}",
-                         direction=direction, raw=raw, ts=TS)  # fmt: skip
-    record.update(extra)
-    return record
 
 
 def cycle_lines(first_conn: int = 1) -> list[str]:
@@ -139,7 +132,7 @@ def test_interleaved_connections_pair_and_frame_each_on_its_own(tmp_path: Path) 
         rec(1, "reply", b"\n803,8102,1,0,0,0\r\n"), rec(2, "reply", b"803,8102,1,0,0,0\r"),
         rec(2, "close"), rec(1, "close"),
     ]  # fmt: skip
-    path = write(tmp_path / "t.jsonl", [json.dumps(r) + "\n" for r in rows])
+    path = write_trace(tmp_path / "t.jsonl", rows)
     learned = learn_profile((str(path), n, r) for n, r in scan_trace(path))
     conflicts = [str(n) for n in learned.notes if n.kind == "conflict"]
     # Conn 1 says CR LF, conn 2 CR, both ways: that is a conflict, and it is said.
@@ -163,7 +156,7 @@ def test_records_the_writer_could_not_decode_are_learned_from_their_bytes(
         {"dir": "request", "conn": 2, "raw": "802,1,1"},
         {"dir": "reply", "conn": 2, "raw": "802,8101"},
     ]  # fmt: skip
-    path = write(tmp_path / "t.jsonl", [json.dumps(r) + "\n" for r in rows])
+    path = write_trace(tmp_path / "t.jsonl", rows)
     learned = learn_profile((str(path), n, r) for n, r in scan_trace(path))
     assert learned.profile["MSR_Start_Measure"].reply == ("MSR_Continuous_Mode", "_int")
     assert learned.profile["MSR_Measure_Feature"].reply == ()
@@ -176,7 +169,7 @@ def test_cut_off_records_are_not_evidence_and_are_said(tmp_path: Path) -> None:
         rec(1, "reply", b"803,8102,1,0", partial=True, error="connection closed"),
         rec(1, "close"),
     ]  # fmt: skip
-    path = write(tmp_path / "t.jsonl", [json.dumps(r) + "\n" for r in rows])
+    path = write_trace(tmp_path / "t.jsonl", rows)
     learned = learn_profile((str(path), n, r) for n, r in scan_trace(path))
     info = [n.message for n in learned.notes if n.kind == "info"]
     assert any(m.startswith("records cut off when recorded (no record end) are not evidence: "
@@ -269,7 +262,7 @@ def test_a_record_of_thousands_of_fields_and_of_many_lengths_stays_bounded(
     for n in range(2, 60):  # 58 more distinct reply lengths
         rows += [rec(n, "request", b"803,1\r\n"),
                  rec(n, "reply", b"803,8102" + b",0" * n + b"\r\n")]  # fmt: skip
-    path = write(tmp_path / "t.jsonl", [json.dumps(r) + "\n" for r in rows])
+    path = write_trace(tmp_path / "t.jsonl", rows)
     learned = learn_profile((str(path), n, r) for n, r in scan_trace(path))
     [conflict] = [n.message for n in learned.notes if n.kind == "conflict" and "reply" in n.part]
     assert "20000 field(s) in 1 record(s)" in conflict
@@ -282,7 +275,7 @@ def test_a_terminator_no_profile_can_hold_is_refused_not_written(
 ) -> None:
     rows = [rec(1, "open"), rec(1, "request", b"802,1,1\r\r\r\r\n"),
             rec(1, "reply", b"802,8101\r\n"), rec(1, "close")]  # fmt: skip
-    path = write(tmp_path / "t.jsonl", [json.dumps(r) + "\n" for r in rows])
+    path = write_trace(tmp_path / "t.jsonl", rows)
     code, out, err = learn_cli(capsys, str(path))
     assert code == 1
     assert (
@@ -373,7 +366,7 @@ def test_any_records_replay_without_raising(
     tmp_path_factory: pytest.TempPathFactory, rows: list[dict[str, Any]], requests: list[str]
 ) -> None:
     path = tmp_path_factory.mktemp("replay") / "t.jsonl"
-    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    write_trace(path, rows)
     try:
         book = load_replay(path, DEFAULT_PROFILE)
     except ConfigError as exc:
