@@ -258,12 +258,15 @@ def _learn(args: argparse.Namespace, base: WireProfile) -> int:
     except InvalidArgument as exc:
         print(f"{prog}: --map: {exc}", file=sys.stderr)
         return 2
+    if not learned.records:  # the notes would only say that nothing was seen
+        for note in learned.notes:
+            if note.kind == "skipped":
+                print(f"{prog}: {note}", file=sys.stderr)
+        print(f"{prog}: no request or reply records in {', '.join(args.traces)}", file=sys.stderr)
+        return 2
     for note in learned.notes:
         if note.kind != "learned":
             print(f"{prog}: {note}", file=sys.stderr)
-    if not learned.records:
-        print(f"{prog}: no request or reply records in {', '.join(args.traces)}", file=sys.stderr)
-        return 2
     if args.output:
         try:
             with open(args.output, "w", encoding="utf-8") as stream:

@@ -849,7 +849,8 @@ class _Writer:
                 self.note(
                     "conflict",
                     f"{part} reply",
-                    f"--map {', '.join(maps.values())} not applied: no {base.code} reply seen",
+                    f"--map {', '.join(f'{n}={p}' for p, n in sorted(maps.items()))} not "
+                    f"applied: no {base.code} reply seen",
                 )
             self._unseen(routine, base, part)
             return

@@ -402,7 +402,7 @@ def test_maps_that_collide_or_do_not_apply(tmp_path: Path) -> None:
     conflicts = kinds(learned, "conflict")
     assert any("--map Judge=5 not applied: the replies carry 4 output field(s)" in c
                for c in conflicts), conflicts  # fmt: skip
-    assert any("[commands.MSR_Start_Measure] reply: --map MSR_Continuous_Mode not applied: no "
+    assert any("[commands.MSR_Start_Measure] reply: --map MSR_Continuous_Mode=1 not applied: no "
                "801 reply seen" in c for c in conflicts), conflicts  # fmt: skip
     assert learned.profile == DEFAULT_PROFILE
 

@@ -236,6 +236,7 @@ def test_a_file_with_nothing_to_learn_exits_2_and_writes_nothing(
     code, out, err = learn_cli(capsys, str(path), "-o", str(target))
     assert code == 2 and message in err
     assert not target.exists() and out == ""
+    assert "NOT SEEN" not in err  # nothing seen is said once, not per command
 
 
 @pytest.mark.parametrize("kind", ["missing", "directory"])
