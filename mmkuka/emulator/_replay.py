@@ -15,9 +15,10 @@ is logged on ``mmkuka.emulator.replay`` and kept in :meth:`ReplayBook.report`.
 State: every request still runs through the state machine, exactly once, as it would
 without a replay; a replayed reply only replaces the bytes sent. So a replayed 801
 opens a task in the emulator too, a later 802 that falls back finds it, and the
-history and web view show the emulator's own judgement of a replayed 803 (the robot
-gets the recorded one). A cell file that matches the captured cell keeps the two in
-step; without one, unmatched requests are answered as the built-in cell would.
+history shows the emulator's own judgement of a replayed 803 (the robot gets the
+recorded one; ``Emulator.exchanges`` holds the bytes sent and their status). A cell
+file that matches the captured cell keeps the two in step; without one, unmatched
+requests are answered as the built-in cell would.
 
 Pairing when loading: on each connection of a trace a reply answers the oldest
 unanswered request. A request that got no reply, or only a cut-off one, is not
