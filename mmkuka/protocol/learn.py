@@ -606,10 +606,17 @@ def learn_profile(
 # -- writing the result ---------------------------------------------------------------
 
 
+_CONTROL = {c: f"\\x{c:02x}" for c in (*range(0x20), 0x7F)}
+
+
 def _comment(text: str) -> str:
-    """A TOML comment, wrapped (an example line is never broken)."""
+    """A TOML comment, wrapped (long words, such as an example record, are not broken).
+
+    Control characters (a file name may hold any) are escaped: TOML allows none in a
+    comment, and a line break would end it.
+    """
     lines = textwrap.wrap(
-        text, width=_WIDTH, initial_indent="# ", subsequent_indent="#   ",
+        text.translate(_CONTROL), width=_WIDTH, initial_indent="# ", subsequent_indent="#   ",
         break_long_words=False, break_on_hyphens=False,
     )  # fmt: skip
     return "\n".join(lines)
@@ -681,9 +688,10 @@ class _Writer:
             f"{len(learner._files)} trace(s):",
         ]
         for path, tally in learner._files.items():
+            sources = ", ".join(sorted(tally.sources)) or "none"
             lines.append(
-                f"#   {path}: {tally.requests} request(s), {tally.replies} reply(s)"
-                f" (source {', '.join(sorted(tally.sources)) or 'none'})"
+                f"#   {path.translate(_CONTROL)}: {tally.requests} request(s), "
+                f"{tally.replies} reply(s) (source {sources.translate(_CONTROL)})"
             )
         lines += [
             "# Each value says what it rests on. CONFIRM: a trace cannot tell (e.g. which field",
@@ -691,7 +699,7 @@ class _Writer:
             "# the base profile's value is kept. Load it with profile=FILE or --profile FILE.",
         ]
         if learner.base.source != "default":
-            lines.append(f"# Base profile: {learner.base.source}")
+            lines.append(_comment(f"Base profile: {learner.base.source}"))
         self.lines += lines
         general = "trace"
         for problem in learner._truncated:

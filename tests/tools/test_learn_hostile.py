@@ -353,6 +353,14 @@ _RECORD = st.fixed_dictionaries(
 )
 
 
+def test_control_characters_in_names_stay_inside_comments(tmp_path: Path) -> None:
+    name = "cell\nrequest_terminator = 'x'\x7f\x01.jsonl"
+    rows = [rec(1, "request", b"802,1,1\r\n", source="pro\nxy"), rec(1, "reply", b"802,8101\r\n")]
+    learned = learn_profile((name, n, r) for n, r in enumerate(rows, start=1))
+    assert profile_from_mapping(tomllib.loads(learned.text)) == learned.profile == DEFAULT_PROFILE
+    assert "cell\\x0arequest_terminator = 'x'\\x7f\\x01.jsonl" in learned.text
+
+
 @given(rows=st.lists(_RECORD, max_size=30))
 def test_any_records_learn_into_a_loadable_profile_and_never_raise(
     rows: list[dict[str, Any]],
