@@ -1,9 +1,11 @@
-"""``mmkuka profile``: show the active wire profile, or check a trace against one.
+"""``mmkuka profile``: show the wire profile, check a trace against one, or learn one.
 
 ``show`` prints the profile as the TOML file a user edits (it loads back unchanged).
 ``check`` replays every request and reply record of a trace (client, proxy or emulator)
 against a profile and lists each record that does not decode, with the reason, so an
-edited profile can be confirmed against what a real server sent.
+edited profile can be confirmed against what a real server sent. ``learn`` writes a
+profile from traces, every value commented with its evidence
+(:mod:`mmkuka.protocol.learn`).
 """
 
 from __future__ import annotations
@@ -16,9 +18,20 @@ from typing import Any
 
 import attrs
 
-from mmkuka._errors import ConfigError
-from mmkuka._trace import TraceFormatError, decode_record, iter_trace, show_bytes
+from mmkuka._errors import ConfigError, InvalidArgument
+from mmkuka._trace import (
+    RecordEnds,
+    SettledRecord,
+    TraceFormatError,
+    TraceProblem,
+    decode_record,
+    iter_trace,
+    name_terminator,
+    scan_trace,
+    show_bytes,
+)
 from mmkuka.protocol.codec import WireCodec
+from mmkuka.protocol.learn import Learner, parse_map
 from mmkuka.protocol.profile import WireProfile, load_profile
 
 __all__ = ["Finding", "check_trace", "register", "run"]
@@ -31,18 +44,31 @@ check: what is checked per record
            connection (it must echo that command), and ends with reply_terminator
   --ignore-terminators skips the terminator checks.
 
+learn: what is learned (the rest is kept from --profile, default the built-in one)
+  per command  request field count and kinds; success reply output count and kinds
+               (an output no KRL routine reads is written as _int, _float or _text)
+  terminators  request_terminator and reply_terminator, from the raw bytes
+  noted only   statuses seen, error replies, NUL padding, unanswered requests
+  A trace cannot tell which field is which output: CONFIRM marks it, and
+  --map OUTPUT=POSITION (e.g. --map Judge=4) says it. Conflicting evidence, or a
+  command never seen, keeps the base value and is said on stderr and in the file.
+
 exit status:
   show   0, or 2 for a bad profile file
   check  0 every record decodes, 1 some record does not, 2 unreadable trace or profile
          (a trace line that is not a trace record, or over 1 MiB, is named as FILE:LINE)
+  learn  0 the profile written fits every record; 1 written, but some evidence
+         conflicts or does not fit, or some lines are not trace records (skipped);
+         2 nothing written: unreadable trace, no request/reply records, bad --map,
+         bad --profile, or the output cannot be written
 """
 
 
 def register(subparsers: Any) -> None:
-    """Add the ``profile`` sub-command (``show``, ``check``) to ``subparsers``."""
+    """Add the ``profile`` sub-command (``show``, ``check``, ``learn``) to ``subparsers``."""
     parser = subparsers.add_parser(
         "profile",
-        help="show the wire profile as TOML, or check a trace against a profile",
+        help="show the wire profile as TOML, check a trace against it, or learn it from traces",
         description=(__doc__ or "").replace("``", ""),
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -63,6 +89,29 @@ def register(subparsers: Any) -> None:
         "--ignore-terminators", action="store_true", help="do not check record terminators"
     )
     check.set_defaults(func=run)
+    learn = actions.add_parser(
+        "learn",
+        help="write a wire profile learned from traces, with the evidence for each value",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    learn.add_argument(
+        "traces", metavar="TRACE.jsonl", nargs="+", help="JSON Lines traces (any source)"
+    )
+    learn.add_argument(
+        "-o", "--output", metavar="FILE", help="write the profile here (default: stdout)"
+    )
+    learn.add_argument(
+        "--map",
+        metavar="OUTPUT=POSITION",
+        action="append",
+        default=[],
+        help="put a reply output at a position (1 = first field after the status); repeatable",
+    )
+    learn.add_argument(
+        "--profile", metavar="FILE", help="base profile: what is not learned is kept from it"
+    )
+    learn.set_defaults(func=run)
 
 
 @attrs.frozen
@@ -84,35 +133,14 @@ class Finding:
     reason: str
 
 
-_EOL = b"\r\n"
-
-
-def _trailing(raw: bytes) -> bytes:
-    return raw[len(raw.rstrip(_EOL)) :]
-
-
-def _leading(raw: bytes) -> bytes:
-    return raw[: len(raw) - len(raw.lstrip(_EOL))]
-
-
 class _Pending:
-    """A record whose terminator is judged once the next record of its stream is seen.
-
-    A CR LF split across two segments, with CR alone an end string, leaves the LF at
-    the start of the next record's ``raw``; the terminator is CR plus that LF.
-    """
+    """A checked record waiting for its terminator (see :class:`RecordEnds`)."""
 
     def __init__(self, line: int, record: Mapping[str, Any], raw: bytes, reasons: list[str]):
         self.line = line
         self.record = record
         self.raw = raw
         self.reasons = reasons
-        self.terminator = _trailing(raw)
-
-
-def _show_terminator(data: bytes) -> str:
-    names = {13: "CR", 10: "LF"}
-    return " ".join(names.get(b, f"0x{b:02x}") for b in data) or "nothing"
 
 
 class _Checker:
@@ -122,7 +150,7 @@ class _Checker:
         self.check_terminators = check_terminators
         # Per connection, the routines of requests not answered yet, oldest first.
         self.asked: dict[tuple[object, object], collections.deque[str | None]] = {}
-        self.pending: dict[tuple[object, object, str], _Pending] = {}
+        self.ends: RecordEnds[_Pending] = RecordEnds()
         self.findings: list[Finding] = []
         self.checked = 0
 
@@ -133,32 +161,27 @@ class _Checker:
             else self.profile.reply_terminator
         )
 
-    def settle(self, key: tuple[object, object, str], next_raw: bytes | None) -> None:
-        pending = self.pending.pop(key, None)
-        if pending is None:
-            return
-        terminator = pending.terminator
-        if next_raw is not None and terminator.endswith(b"\r"):
-            terminator += _leading(next_raw)[:1] if next_raw.startswith(b"\n") else b""
-        direction = key[2]
-        expected = self.expected(direction)
-        # A writer that kept no terminator in raw (raw == record) leaves nothing to check.
-        if self.check_terminators and terminator and terminator != expected:
-            name = f"{direction}_terminator"
-            pending.reasons.append(
-                f"ends with {_show_terminator(terminator)}, but the profile's {name} is "
-                f"{_show_terminator(expected)}"
-            )
-        if pending.reasons:
-            conn, reason = pending.record.get("conn"), "; ".join(pending.reasons)
-            self.findings.append(Finding(pending.line, conn, direction, pending.raw, reason))
+    def settle(self, settled: list[SettledRecord[_Pending]]) -> None:
+        for done in settled:
+            pending, terminator = done.item, done.terminator
+            direction = str(pending.record.get("dir"))
+            expected = self.expected(direction)
+            # A writer that kept no terminator in raw (raw == record) leaves nothing to check.
+            if self.check_terminators and terminator and terminator != expected:
+                name = f"{direction}_terminator"
+                pending.reasons.append(
+                    f"ends with {name_terminator(terminator)}, but the profile's {name} is "
+                    f"{name_terminator(expected)}"
+                )
+            if pending.reasons:
+                conn, reason = pending.record.get("conn"), "; ".join(pending.reasons)
+                self.findings.append(Finding(pending.line, conn, direction, pending.raw, reason))
 
     def feed(self, line: int, record: Mapping[str, Any]) -> None:
         direction = record.get("dir")
         stream = (record.get("source"), record.get("conn"))
         if direction in ("open", "close"):
-            for d in ("request", "reply"):
-                self.settle((*stream, d), None)
+            self.settle(self.ends.end((*stream, "request"), (*stream, "reply")))
             self.asked.pop(stream, None)
             return
         if direction not in ("request", "reply"):
@@ -171,8 +194,6 @@ class _Checker:
             if text is not None
             else raw.strip(b" \t\r\n\x00")
         )
-        key = (*stream, direction)
-        self.settle(key, raw)
         reasons: list[str] = []
         if record.get("partial"):
             # Cut off when recorded: the connection closed mid-record, or over BUFFSIZE.
@@ -187,11 +208,11 @@ class _Checker:
                 decoded, error, _ = decode_record(self.codec, "reply", body, routine)
             if decoded is None:
                 reasons.append(error or "does not decode")
-        self.pending[key] = _Pending(line, record, raw or body, reasons)
+        pending = _Pending(line, record, raw or body, reasons)
+        self.settle(self.ends.add((*stream, direction), raw or body, pending))
 
     def finish(self) -> list[Finding]:
-        for key in list(self.pending):
-            self.settle(key, None)
+        self.settle(self.ends.finish())
         return sorted(self.findings, key=lambda f: f.line)
 
 
@@ -214,13 +235,72 @@ def check_trace(
     return checker.checked, checker.finish()
 
 
+def _learn(args: argparse.Namespace, base: WireProfile) -> int:
+    prog = "mmkuka profile learn"
+    try:
+        maps = [parse_map(text) for text in args.map]
+    except InvalidArgument as exc:
+        print(f"{prog}: --map: {exc}", file=sys.stderr)
+        return 2
+    learner = Learner(base)
+    for path in args.traces:
+        try:
+            for line, item in scan_trace(path):
+                if isinstance(item, TraceProblem):
+                    learner.skip(item)
+                else:
+                    learner.feed(path, line, item)
+        except OSError as exc:
+            print(f"{prog}: cannot read {path}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+    try:
+        learned = learner.result(maps, source=args.output or "<stdout>")
+    except InvalidArgument as exc:
+        print(f"{prog}: --map: {exc}", file=sys.stderr)
+        return 2
+    if not learned.records:  # the notes would only say that nothing was seen
+        for note in learned.notes:
+            if note.kind == "skipped":
+                print(f"{prog}: {note}", file=sys.stderr)
+        print(f"{prog}: no request or reply records in {', '.join(args.traces)}", file=sys.stderr)
+        return 2
+    for note in learned.notes:
+        if note.kind != "learned":
+            print(f"{prog}: {note}", file=sys.stderr)
+    if args.output:
+        try:
+            with open(args.output, "w", encoding="utf-8") as stream:
+                stream.write(learned.text)
+        except OSError as exc:
+            print(f"{prog}: cannot write {args.output}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+    else:
+        sys.stdout.write(learned.text)
+    tally = collections.Counter(note.kind for note in learned.notes)
+    said = ", ".join(
+        f"{tally[kind]} {kind}"
+        for kind in ("confirm", "conflict", "misfit", "missing", "skipped")
+        if tally[kind]
+    )
+    where = f"wrote {args.output}" if args.output else "written to stdout"
+    verdict = "fits every record" if learned.fits else "does NOT fit every record"
+    print(
+        f"{prog}: {learned.records} record(s) from {len(args.traces)} trace(s); {where}; "
+        f"the profile {verdict}" + (f" ({said})" if said else ""),
+        file=sys.stderr,
+    )
+    return 0 if learned.fits else 1
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run ``mmkuka profile show|check``; returns the exit status (see the epilog)."""
+    """Run ``mmkuka profile show|check|learn``; returns the exit status (see the epilog)."""
     try:
         profile = load_profile(args.profile)
     except ConfigError as exc:
         print(f"mmkuka profile: {exc}", file=sys.stderr)
         return 2
+    if args.profile_action == "learn":
+        return _learn(args, profile)
     if args.profile_action == "show":
         sys.stdout.write(profile.to_toml())
         return 0

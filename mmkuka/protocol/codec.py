@@ -29,7 +29,7 @@ from mmkuka._errors import (
 )
 from mmkuka._status import Status
 from mmkuka.protocol._fields import KRL_INT, Field, FieldValue
-from mmkuka.protocol.profile import DEFAULT_PROFILE, CommandProfile, WireProfile
+from mmkuka.protocol.profile import DEFAULT_PROFILE, CommandProfile, WireProfile, reply_field
 
 __all__ = ["Reply", "Request", "RequestError", "WireCodec", "default_codec"]
 
@@ -119,7 +119,7 @@ class WireCodec:
                 code_text=str(command.code),
                 params=spec.params,
                 request=tuple((n, spec.params[n]) for n in command.request),
-                reply=tuple((n, spec.outputs[n]) for n in command.reply),
+                reply=tuple((n, reply_field(spec, n)) for n in command.reply),
                 zero_outputs=MappingProxyType({n: fl.default for n, fl in spec.outputs.items()}),
                 default_args=MappingProxyType({n: fl.default for n, fl in spec.params.items()}),
                 param_names=frozenset(spec.params),
@@ -284,11 +284,13 @@ class WireCodec:
         outputs = dict(plan.zero_outputs)
         for (name, fl), text in zip(plan.reply, values, strict=True):
             try:
-                outputs[name] = fl.parse(text)
+                value = fl.parse(text)
             except FieldError as exc:
                 raise RemoteProtocolError(
                     f"reply {record[:80]!r}: output {name}: {exc}", raw=record
                 ) from None
+            if name in outputs:  # an unnamed field (profile.UNNAMED_FIELDS) is checked, not kept
+                outputs[name] = value
         return Reply(command.routine, command.code, status, MappingProxyType(outputs), True, raw)
 
     def _check_error_status(self, record: bytes, command: CommandProfile, status: int) -> None:
