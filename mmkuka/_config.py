@@ -36,7 +36,6 @@ import logging
 import math
 import os
 import re
-import stat
 from collections.abc import Callable, Mapping
 from importlib import resources
 from pathlib import Path, PurePath
@@ -46,6 +45,7 @@ import attrs
 from lxml import etree
 
 from mmkuka._errors import ConfigError
+from mmkuka._files import read_capped
 from mmkuka.protocol._framing import EOS_MAX_ALTERNATIVES, EOS_MAX_CODES, parse_eos
 
 __all__ = [
@@ -440,28 +440,8 @@ def find_config(
 
 
 def _read_capped(path: Path) -> bytes:
-    fname = path.name
-    # O_NONBLOCK so that opening a FIFO named like a config file cannot hang us.
-    flags = os.O_RDONLY | getattr(os, "O_BINARY", 0) | getattr(os, "O_NONBLOCK", 0)
-    try:
-        fd = os.open(path, flags)
-    except OSError as exc:
-        raise ConfigError(f"{fname}: cannot open {path}: {exc.strerror or exc}") from exc
-    try:
-        with open(fd, "rb", closefd=True) as f:
-            info = os.fstat(f.fileno())
-            if not stat.S_ISREG(info.st_mode):
-                raise ConfigError(f"{fname}: {path} is not a regular file")
-            if info.st_size > MAX_CONFIG_BYTES:
-                raise ConfigError(_too_big(fname))
-            # One byte more than allowed tells "too big" from "exactly the limit" even if
-            # the file grew after fstat, without reading the rest.
-            data = f.read(MAX_CONFIG_BYTES + 1)
-    except OSError as exc:
-        raise ConfigError(f"{fname}: cannot read {path}: {exc.strerror or exc}") from exc
-    if len(data) > MAX_CONFIG_BYTES:
-        raise ConfigError(_too_big(fname))
-    return data
+    # The one guard for every file a user names (FIFOs, devices, size): see _files.
+    return read_capped(path, max_bytes=MAX_CONFIG_BYTES, name=path.name, what=str(path))
 
 
 def _too_big(fname: str) -> str:

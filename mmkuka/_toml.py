@@ -6,6 +6,7 @@ import sys
 from typing import Any
 
 from mmkuka._errors import ConfigError
+from mmkuka._files import read_capped
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -27,18 +28,17 @@ def read_toml(source: str, *, what: str, max_bytes: int) -> dict[str, Any]:
         The parsed document.
 
     Raises:
-        ConfigError: unreadable, larger than ``max_bytes``, not UTF-8 or not TOML;
-            the message names the file.
+        ConfigError: unreadable, not a regular file (a FIFO is refused without
+            waiting for a writer), larger than ``max_bytes``, not UTF-8, not TOML, or
+            nested too deeply for the parser; the message names the file.
     """
-    try:
-        with open(source, "rb") as stream:
-            raw = stream.read(max_bytes + 1)
-    except OSError as exc:
-        raise ConfigError(f"{source}: cannot read {what}: {exc.strerror or exc}") from exc
-    if len(raw) > max_bytes:
-        raise ConfigError(f"{source}: {what} is larger than {max_bytes} bytes")
+    raw = read_capped(source, max_bytes=max_bytes, name=source, what=what)
     try:
         data: dict[str, Any] = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{source}: invalid TOML: {exc}") from exc
+    except RecursionError:
+        # tomllib recurses once per nesting level: a = [[[...]]] 5000 deep exhausts
+        # the stack. No real profile or cell nests more than a few levels.
+        raise ConfigError(f"{source}: invalid TOML: arrays or tables nested too deeply") from None
     return data
