@@ -76,7 +76,10 @@ _FLAG_RANGE = (1, 4096)
 _BUFFSIZE_RANGE = (1, 65534)
 _BUFFERING_LIMIT_RANGE = (1, 512)
 _SIZE_RANGE = (1, 65534)
+# Connect 0 means "the call's deadline alone" (as EKI_Open); Receive is the deadline for
+# a reply, and 0 would leave none: no call could use it.
 _TIMEOUT_MS_RANGE = (0, 3_600_000)
+_RECEIVE_MS_RANGE = (1, 3_600_000)
 # The manual shows one or two alternatives; a cap keeps a hostile file from handing the
 # record framer thousands of strings to search for. The rules live with parse_eos.
 _EOS_MAX_CODES = EOS_MAX_CODES
@@ -90,9 +93,12 @@ _DEFAULT_RECEIVE_MS = 5000
 
 _BUFFERING_MODES = frozenset({"FIFO", "LIFO"})
 
-# Matched on raw bytes before lxml runs; case-insensitive because XML keywords are
-# case-sensitive but a near-miss spelling still signals a hostile or broken file.
-_DTD_MARKUP = re.compile(rb"<!(?:DOCTYPE|ENTITY)", re.IGNORECASE)
+# Matched on raw bytes before lxml runs. A declaration is case-insensitive because XML
+# keywords are case-sensitive but a near-miss spelling still signals a hostile or broken
+# file; the three kinds of text the scan steps over (comments, CDATA, processing
+# instructions) are case-sensitive, exactly what the XML parser takes as text.
+_DTD_MARKUP = re.compile(rb"<!--|<!\[CDATA\[|<\?|(?i:<!(?:DOCTYPE|ENTITY))")
+_TEXT_ENDS = {b"<!--": b"-->", b"<![CDATA[": b"]]>", b"<?": b"?>"}
 _DECIMAL = re.compile(r"-?[0-9]+")  # [0-9] is ASCII only, unlike \d
 _MAX_DIGITS = 12  # longer than any in-range value; avoids int() on huge digit strings
 _SHOW_MAX = 40
@@ -122,14 +128,18 @@ def _int_range(lo: int, hi: int, *, optional: bool = False) -> _Validator:
     return check
 
 
-def _seconds(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
-        raise TypeError(f"{_where(instance, attribute)}: expected float seconds, got {value!r}")
-    hi = _TIMEOUT_MS_RANGE[1] / 1000
-    if not math.isfinite(value) or not 0 <= value <= hi:
-        raise ConfigError(
-            f"{_where(instance, attribute)}: {value!r} is out of range 0..{hi:g} seconds"
-        )
+def _seconds_in(lo_ms: int, hi_ms: int) -> _Validator:
+    lo, hi = lo_ms / 1000, hi_ms / 1000
+
+    def check(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            raise TypeError(f"{_where(instance, attribute)}: expected float seconds, got {value!r}")
+        if not math.isfinite(value) or not lo <= value <= hi:
+            raise ConfigError(
+                f"{_where(instance, attribute)}: {value!r} is out of range {lo:g}..{hi:g} seconds"
+            )
+
+    return check
 
 
 def _nonempty_str(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
@@ -284,8 +294,8 @@ class EkiConfig:
     name: str = attrs.field(validator=_nonempty_str)
     ip: str = attrs.field(validator=_host)
     port: int = attrs.field(validator=_int_range(*_PORT_RANGE))
-    connect_timeout_s: float = attrs.field(validator=_seconds)
-    receive_timeout_s: float = attrs.field(validator=_seconds)
+    connect_timeout_s: float = attrs.field(validator=_seconds_in(*_TIMEOUT_MS_RANGE))
+    receive_timeout_s: float = attrs.field(validator=_seconds_in(*_RECEIVE_MS_RANGE))
     alive_flag: int | None = attrs.field(validator=_int_range(*_FLAG_RANGE, optional=True))
     buffering: Buffering = attrs.field(validator=attrs.validators.instance_of(Buffering))
     buffsize_limit: int = attrs.field(validator=_int_range(*_BUFFSIZE_RANGE))
@@ -711,7 +721,7 @@ class _Parser:
                 )
             if "Receive" in attributes:
                 out.receive_ms = self.integer(
-                    "<TIMEOUT Receive>", attributes["Receive"], *_TIMEOUT_MS_RANGE
+                    "<TIMEOUT Receive>", attributes["Receive"], *_RECEIVE_MS_RANGE
                 )
 
         messages = self.optional(found, "MESSAGES")
@@ -781,6 +791,25 @@ class _Parser:
             eos=self.eos("<ELEMENT EOS>", attributes["EOS"]),
             size=size,
         )
+
+
+def _declaration(data: bytes) -> re.Match[bytes] | None:
+    """The first ``<!DOCTYPE``/``<!ENTITY`` outside comments, CDATA and PIs, if any.
+
+    Linear: each piece of text is skipped with one ``find`` of its end. An unterminated
+    comment (or CDATA, or PI) ends the scan: the parser refuses such a file anyway, and
+    after parsing the tree is checked for a DOCTYPE once more.
+    """
+    pos = 0
+    while (match := _DTD_MARKUP.search(data, pos)) is not None:
+        end = _TEXT_ENDS.get(match.group())
+        if end is None:
+            return match  # a declaration
+        close = data.find(end, match.end())
+        if close < 0:
+            return None
+        pos = close + len(end)
+    return None
 
 
 def _hardened_parser() -> etree.XMLParser:
@@ -857,7 +886,7 @@ def parse_config(data: bytes, *, source: str = "<bytes>") -> EkiConfig:
             f"{fname}: contains a NUL byte at byte {nul} "
             "(UTF-16/UTF-32 files are not supported; save it as UTF-8)"
         )
-    match = _DTD_MARKUP.search(data)
+    match = _declaration(data)
     if match is not None:
         line = data.count(b"\n", 0, match.start()) + 1
         keyword = match.group()[2:].decode("ascii").upper()  # without the "<!"

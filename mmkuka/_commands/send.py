@@ -224,13 +224,15 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, OSError) as exc:
         print(f"mmkuka send: {exc}", file=sys.stderr)
         return EXIT_FAILED
-    timeout = args.timeout if args.timeout is not None else server.receive_timeout_s
-    timeout = DEFAULT_TIMEOUT_S if timeout is None else timeout
-    try:
-        timeout = check_seconds("--timeout", timeout)
-    except InvalidArgument as exc:
-        print(f"mmkuka send: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+    # Only --timeout is checked here: the XML's Receive timeout was checked when the
+    # file was loaded, and a message about it must name the file, not --timeout.
+    timeout = DEFAULT_TIMEOUT_S if server.receive_timeout_s is None else server.receive_timeout_s
+    if args.timeout is not None:
+        try:
+            timeout = check_seconds("--timeout", args.timeout)
+        except InvalidArgument as exc:
+            print(f"mmkuka send: {exc}", file=sys.stderr)
+            return EXIT_FAILED
     terminator = TERMINATORS[args.terminator] if args.terminator else profile.request_terminator
 
     lines: Iterable[bytes]

@@ -156,11 +156,6 @@ def test_any_doctype_or_entity_spelling_refused(prolog: str) -> None:
     assert "line " in message
 
 
-def test_doctype_even_inside_a_comment_is_refused() -> None:
-    # Conservative by design: the byte scan does not parse, so it cannot tell a comment.
-    refused(with_port_text("4000", "<!-- <!DOCTYPE x> -->\n"))
-
-
 def test_internal_entity_harmless_value_still_refused() -> None:
     prolog = '<!DOCTYPE ETHERNETKRL [<!ENTITY p "4000">]>\n'
     refused(with_port_text("&p;", prolog))
