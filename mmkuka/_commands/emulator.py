@@ -78,6 +78,14 @@ def register(subparsers: Any) -> None:
         metavar="N",
         help="connections served at once (default 1024)",
     )
+    parser.add_argument(
+        "--strict",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="refuse calls that break the vendor's calling rules: 803 with no feature "
+        "measured answers 8005, 805 while that part is being measured 8002 (default: "
+        "the cell's 'strict', else off)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -93,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
             idle_timeout=args.idle_timeout,
             max_connections=args.max_connections,
             history_file=args.history,
+            strict=getattr(args, "strict", None),
         )
     except (ConfigError, ValueError) as exc:
         print(f"mmkuka emulator: {exc}", file=sys.stderr)
@@ -125,8 +134,10 @@ def run(args: argparse.Namespace) -> int:
                 )
             host = f"[{emulator.host}]" if ":" in emulator.host else emulator.host  # IPv6
             print(f"mmkuka emulator listening on {host}:{emulator.port}", flush=True)
+            mode = "; strict mode" if emulator.strict else ""
             print(
-                f"cell: {emulator.cell.source}; profile: {emulator.profile.source}; Ctrl-C to stop",
+                f"cell: {emulator.cell.source}; profile: {emulator.profile.source}{mode}; "
+                "Ctrl-C to stop",
                 flush=True,
             )
             # Wake up now and then: the signal handler runs in this thread between waits.

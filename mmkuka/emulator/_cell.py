@@ -9,6 +9,7 @@ comments; in short::
     seed = 0                    # mixed into every random deviation
     projects = [1, 2]           # Job IDs known to Mech-Metrics (800 switches between them)
     active_project = 1          # open at start; 0 = none (every command but 800 -> 8003)
+    strict = false              # refuse calls that break the vendor's calling rules
 
     [parts.1]                   # part ID 1..99
     name = "bracket"            # optional pinned name: 801 with another name -> 8004
@@ -56,6 +57,7 @@ from mmkuka.protocol._fields import KRL_INT_MAX
 from mmkuka.protocol.profile import COMMANDS
 
 __all__ = [
+    "MAX_ITEM_VALUE",
     "Cell",
     "Feature",
     "Item",
@@ -68,6 +70,13 @@ __all__ = [
 
 MAX_CELL_BYTES = 4 * 1024 * 1024
 """A cell file larger than this is refused (it is untrusted input)."""
+
+MAX_ITEM_VALUE = 1e12
+"""Largest magnitude of any number of an item (nominal, deviation, tolerances, random
+mean and sigma). Far beyond any real measurement, and small enough that
+``nominal + deviation`` (or ``nominal + gauss(mean, sigma)``) is always finite: a cell
+whose arithmetic could overflow to ``inf`` is refused at load, so the robot's reply and
+the history (which stores only finite numbers) can never disagree."""
 
 _MAX_ITEMS = 1000  # per feature; far more than a real feature, bounds memory
 _MAX_ROUNDS = 1_000_000
@@ -97,6 +106,8 @@ class Item:
         nominal: the nominal value.
         tol1, tol2, tol3: tolerance bands (``0 < tol1 < tol2 < tol3``); the item is
             *beyond tolerance n* when ``abs(value - nominal) > tol_n``.
+
+    A cell file's numbers here are limited to +-:data:`MAX_ITEM_VALUE`.
         deviation: the fixed deviation from nominal (used when ``random`` is None).
         random: a seeded random deviation instead of the fixed one.
     """
@@ -171,6 +182,8 @@ class Cell:
         calibration: the raw ``[calibration]`` table, passed to
             :func:`mmkuka.emulator._calibration.calibration_settings_from_toml`.
         source: the file it came from (or ``"built-in"``), for messages.
+        strict: strict mode (see :class:`~mmkuka.emulator._state.CellState`): 803 with
+            no feature measured and 805 during that part's measurement are refused.
     """
 
     name: str
@@ -182,6 +195,7 @@ class Cell:
     faults: tuple[Fault, ...] = ()
     calibration: Mapping[str, Any] = attrs.field(factory=lambda: MappingProxyType({}))
     source: str = attrs.field(default="<mapping>", eq=False)
+    strict: bool = False
 
 
 # -- validation helpers ---------------------------------------------------------------
@@ -209,6 +223,16 @@ def _float(value: object, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ConfigError(f"{where}: {value!r} must be a finite number")
     return float(value)
+
+
+def _item_value(value: object, where: str) -> float:
+    number = _float(value, where)
+    if abs(number) > MAX_ITEM_VALUE:
+        raise ConfigError(
+            f"{where}: {value!r} must be within +-{MAX_ITEM_VALUE:g} (a larger value "
+            "would overflow the emulator's arithmetic)"
+        )
+    return number
 
 
 def _name(value: object, where: str, max_len: int) -> str:
@@ -240,8 +264,11 @@ _RANDOM_KEYS = frozenset({"sigma", "mean", "seed"})
 _FEATURE_KEYS = frozenset({"name", "items", "status"})
 _PART_KEYS = frozenset({"name", "rounds", "projects", "features"})
 _CELL_KEYS = frozenset(
-    {"name", "seed", "projects", "active_project", "parts", "delays", "faults", "calibration"}
-)
+    {
+        "name", "seed", "projects", "active_project", "parts", "delays", "faults",
+        "calibration", "strict",
+    }
+)  # fmt: skip
 
 
 def _item(table: Mapping[str, Any], where: str) -> Item:
@@ -250,7 +277,7 @@ def _item(table: Mapping[str, Any], where: str) -> Item:
         if key not in table:
             raise ConfigError(f"{where}: missing key {key!r}")
     name = _name(table["name"], f"{where} name", 64)
-    tol1, tol2, tol3 = (_float(table[k], f"{where} {k}") for k in ("tol1", "tol2", "tol3"))
+    tol1, tol2, tol3 = (_item_value(table[k], f"{where} {k}") for k in ("tol1", "tol2", "tol3"))
     if not 0 < tol1 < tol2 < tol3:
         raise ConfigError(
             f"{where}: tolerances must satisfy 0 < tol1 < tol2 < tol3, got "
@@ -264,21 +291,21 @@ def _item(table: Mapping[str, Any], where: str) -> Item:
         _unknown(spec, _RANDOM_KEYS, f"{where} random")
         if "sigma" not in spec:
             raise ConfigError(f"{where} random: missing key 'sigma'")
-        sigma = _float(spec["sigma"], f"{where} random.sigma")
+        sigma = _item_value(spec["sigma"], f"{where} random.sigma")
         if sigma < 0:
             raise ConfigError(f"{where} random.sigma: {sigma!r} must be >= 0")
         random = RandomDeviation(
             sigma,
-            _float(spec.get("mean", 0.0), f"{where} random.mean"),
+            _item_value(spec.get("mean", 0.0), f"{where} random.mean"),
             _int(spec.get("seed", 0), f"{where} random.seed", -(2**63), 2**63 - 1),
         )
     return Item(
         name,
-        _float(table.get("nominal", 0.0), f"{where} nominal"),
+        _item_value(table.get("nominal", 0.0), f"{where} nominal"),
         tol1,
         tol2,
         tol3,
-        deviation=_float(table.get("deviation", 0.0), f"{where} deviation"),
+        deviation=_item_value(table.get("deviation", 0.0), f"{where} deviation"),
         random=random,
     )
 
@@ -377,6 +404,9 @@ def cell_from_mapping(data: Mapping[str, Any], *, source: str = "<mapping>") -> 
         fault_from_mapping(t, f"{source}: faults[{i}]") for i, t in enumerate(raw_faults)
     )
     calibration = _table(data.get("calibration", {}), f"{source}: [calibration]")
+    strict = data.get("strict", False)
+    if not isinstance(strict, bool):
+        raise ConfigError(f"{source}: strict: {strict!r} must be true or false")
     return Cell(
         name,
         seed,
@@ -387,6 +417,7 @@ def cell_from_mapping(data: Mapping[str, Any], *, source: str = "<mapping>") -> 
         faults,
         MappingProxyType(dict(calibration)),
         source=source,
+        strict=strict,
     )
 
 

@@ -165,6 +165,9 @@ class Emulator:
         history_file: a JSON Lines file keeping :attr:`history` across restarts:
             loaded here, appended (one line, fsynced) for every closed task before
             the reply is sent, locked while the emulator runs.
+        strict: strict mode (see :mod:`mmkuka.emulator._state`): 803 with no feature
+            measured answers 8005, 805 during that part's measurement 8002. ``None``
+            (the default) takes the cell's ``strict`` (itself false by default).
 
     Use it as a context manager, or call :meth:`start` and :meth:`stop`::
 
@@ -194,6 +197,7 @@ class Emulator:
         max_exchanges: int = 100_000,
         max_history: int = 100_000,
         history_file: str | os.PathLike[str] | None = None,
+        strict: bool | None = None,
     ) -> None:
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port={port!r} must be an integer 0..65535")
@@ -211,7 +215,7 @@ class Emulator:
         self.cell = load_cell(cell)
         self.profile = load_profile(profile)
         self.codec = WireCodec(self.profile)
-        self.state = CellState(self.cell, self.profile, max_history=max_history)
+        self.state = CellState(self.cell, self.profile, max_history=max_history, strict=strict)
         self.history_file: HistoryFile | None = None
         if history_file is not None:
             self.history_file = HistoryFile(history_file, max_history)
@@ -455,6 +459,11 @@ class Emulator:
     def main_view(self) -> PartRecord | None:
         """The finished part last selected by 805, or None."""
         return self.state.main_view
+
+    @property
+    def strict(self) -> bool:
+        """Whether strict mode is on (from ``strict=`` or the cell)."""
+        return self.state.strict
 
     @property
     def connections(self) -> int:

@@ -31,11 +31,27 @@ Rules (issue 3 §4; checked in this order, the first failing one answers):
 7. ``803`` (MSR_End_Measure): no open task -> 8005; else the task is judged and
    closed -> ``8102,<Judge>,<FC1>,<FC2>,<FC3>``: ``Failed_Count[n]`` = items beyond
    tolerance n (``abs(deviation) > tol_n``), Judge 1 when ``Failed_Count[1]`` is 0.
-   A task with no measured feature is judged 1 with counts 0. The record goes to the
+   A task with no measured feature is judged 1 with counts 0 (strict mode: 8005,
+   see below). The record goes to the
    history under the task's SN at closing time (so 801 with an empty SN, 804 "ert",
    803 stores it as "ert").
 8. ``805`` (MSR_View_Piece_Data): no finished (judged, not aborted) part with this SN
-   for this part ID -> 8004; else the latest one becomes the "main view" -> 8104.
+   for this part ID -> 8004; else the latest one becomes the "main view" -> 8104
+   (strict mode: 8002 while the part ID has an open task, see below).
+
+Strict mode (``strict=True``; off by default): two calls that break the vendor's
+calling rules are refused instead of answered as a lenient server would:
+
+* 803 on a task in which no feature was measured (no 802 answered 8101) -> 8005
+  (measurement task not started: no measurement ran). The task stays open, nothing
+  is judged or stored, so the robot may still measure and end it.
+* 805 for a part ID whose task is open -> 8002 (the vendor: 805 "can be sent at any
+  point when no measurement is in progress"; it has no "busy" code, and the request
+  is not valid at that moment). Checked before the SN is looked up.
+
+Off, 803 on an empty task judges it OK with counts 0 (rule 7) and 805 is answered at
+any time (rule 8): what every earlier release did, and what the vendor's manuals
+document for well-behaved programs.
 
 Continuous mode: a part with ``rounds = N`` answers Continuous_Mode 1 to the 801 of
 rounds 1..N-1 and 0 to round N. A round counts as done when its 803 judges it; an
@@ -91,6 +107,8 @@ _NO_PROJECT = int(Status.PROJECT_NOT_OPEN)
 _NO_PART = int(Status.PART_NOT_FOUND)
 _NO_TASK = int(Status.TASK_NOT_STARTED)
 _NO_FEATURE = int(Status.MSR_NOT_OPEN)
+_STRICT_NOTHING_MEASURED = int(Status.TASK_NOT_STARTED)
+_STRICT_VIEW_DURING_MEASUREMENT = int(Status.INVALID_PARAMETER)
 
 
 @attrs.frozen
@@ -345,12 +363,24 @@ class CellState:
         profile: the wire profile (its success codes are the ones answered).
         max_history: most records kept; the oldest are dropped beyond it, so a long
             run cannot grow memory without bound.
+        strict: strict mode (see the module docstring); ``None`` takes the cell's.
     """
 
-    def __init__(self, cell: Cell, profile: WireProfile, *, max_history: int = 100_000) -> None:
+    def __init__(
+        self,
+        cell: Cell,
+        profile: WireProfile,
+        *,
+        max_history: int = 100_000,
+        strict: bool | None = None,
+    ) -> None:
         if max_history < 1:
             raise ValueError(f"max_history={max_history!r} must be >= 1")
+        if strict is not None and not isinstance(strict, bool):
+            raise ValueError(f"strict={strict!r} must be True, False or None (the cell's)")
         self.cell = cell
+        self.strict: bool = cell.strict if strict is None else strict
+        """Whether strict mode is on (see the module docstring)."""
         self._success = {r: c.success for r, c in profile.commands.items()}
         self._max_history = max_history
         self._lock = threading.RLock()
@@ -573,9 +603,14 @@ class CellState:
         return self._ok("MSR_Set_Piece_Info")
 
     def _end(self, part: Part, args: Args) -> Answer:
-        task = self._tasks.pop(part.part_id, None)
+        task = self._tasks.get(part.part_id)
         if task is None:
             return _NO_TASK, {}
+        if self.strict and not task.features:
+            # Left open: the robot may still measure and end it.
+            log.info("part %d: strict: 803 with no feature measured -> 8005", part.part_id)
+            return _STRICT_NOTHING_MEASURED, {}
+        del self._tasks[part.part_id]
         beyond = [r.beyond for r in task.items.values()]
         fc1, fc2, fc3 = (sum(1 for b in beyond if b >= n) for n in (1, 2, 3))
         judge = 1 if fc1 == 0 else 0
@@ -593,6 +628,9 @@ class CellState:
         return self._ok("MSR_End_Measure", outputs)
 
     def _view(self, part: Part, args: Args) -> Answer:
+        if self.strict and part.part_id in self._tasks:
+            log.info("part %d: strict: 805 during a measurement -> 8002", part.part_id)
+            return _STRICT_VIEW_DURING_MEASUREMENT, {}
         record = self._finished.get((part.part_id, str(args["Piece_Sn"])))
         if record is None:
             return _NO_PART, {}
