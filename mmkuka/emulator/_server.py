@@ -43,6 +43,7 @@ import attrs
 
 from mmkuka._errors import ProtocolError
 from mmkuka._net import is_loopback
+from mmkuka._ratelimit import RateLimitedLog
 from mmkuka._status import Status
 from mmkuka._trace import TraceWriter, WireTracer
 from mmkuka.emulator._calibration import CalibrationDriver, calibration_settings_from_toml
@@ -249,6 +250,11 @@ class Emulator:
         self._connections = 0
         self._closing = False
         self._codes = {r: c.code for r, c in self.profile.commands.items()}
+        # A flood of refusals must not become a flood of lines (see mmkuka._ratelimit).
+        # (``log`` is the trace-file argument here; the module logger is named.)
+        logger = logging.getLogger("mmkuka.emulator.server")
+        self._refused = RateLimitedLog(logger, "connection(s) refused at the connection limit")
+        self._oversize = RateLimitedLog(logger, "connection(s) closed over the buffer limit")
 
     def __repr__(self) -> str:
         state = "running" if self.running else "stopped"
@@ -368,6 +374,8 @@ class Emulator:
             thread.join(timeout)
             if thread.is_alive():  # pragma: no cover - only if a handler hangs
                 log.error("emulator thread did not stop within %.1f s", timeout)
+        self._refused.close()
+        self._oversize.close()
         if self._writer is not None:
             self._writer.close()
         self._close_history()
@@ -569,7 +577,7 @@ class Emulator:
             if self._closing:
                 return
             if self._connections >= self.max_connections:
-                log.warning(
+                self._refused.event(
                     "connection %d from %s refused: %d connections open (the limit)",
                     conn_id,
                     peer,
@@ -657,7 +665,7 @@ class Emulator:
                         return "closed by the emulator"
                     deadline = loop.time() + self.idle_timeout
             except ProtocolError as exc:
-                log.warning("connection %d from %s closed: %s", conn.id, conn.peer, exc)
+                self._oversize.event("connection %d from %s closed: %s", conn.id, conn.peer, exc)
                 if mirror:
                     self._trace("feed", conn.id, conn.peer, "request", bytes(mirror))
                 self._trace("event", conn.id, conn.peer, "error", error=str(exc))

@@ -193,6 +193,7 @@ HUGE = 10 * MIB
 CHUNK = b"7" * 65536  # sent over and over: the senders themselves hold 64 KiB, not 10 MiB
 SENDERS = 4
 HELD = re.compile(r"(\d+) bytes received without a record end \(BUFFSIZE limit (\d+)\)")
+MORE_CUT = re.compile(r"(\d+) more connection\(s\) closed over the buffer limit")
 
 
 def test_10_mib_lines_are_cut_at_the_buffer_limit(
@@ -229,11 +230,14 @@ def test_10_mib_lines_are_cut_at_the_buffer_limit(
     # Every sender was closed by the emulator (most get a reset long before 10 MiB:
     # what they did send sits in the kernel's socket buffers, not in the emulator).
     assert len(results) == SENDERS and all(closed for _, closed in results), results
-    # Each line was refused one byte past the limit: the emulator reads no more than
-    # fits, so it never held more than buffer_limit + 1 bytes of a line.
-    held = [HELD.search(r.getMessage()) for r in caplog.records]
-    cut = [(int(m.group(1)), int(m.group(2))) for m in held if m]
-    assert cut == [(65537, 65536)] * SENDERS, cut
+    # The line was refused one byte past the limit: the emulator reads no more than
+    # fits, so it never held more than buffer_limit + 1 bytes of a line. The first
+    # refusal is logged in full, the others are counted in one summary (rate-limited).
+    messages = [r.getMessage() for r in caplog.records]
+    cut = [(int(m.group(1)), int(m.group(2))) for m in map(HELD.search, messages) if m]
+    assert cut == [(65537, 65536)], cut
+    more = [int(m.group(1)) for m in map(MORE_CUT.search, messages) if m]
+    assert sum(more) == SENDERS - 1, messages
     # And the whole process (emulator, robot, senders) never held one such line.
     assert peak < 4 * MIB, f"peak {peak / MIB:.1f} MiB while {SENDERS} x 10 MiB were offered"
 
