@@ -1,21 +1,29 @@
 """A transparent TCP relay that records both directions of every connection.
 
 Put it between a real KUKA controller and a real Mech-Metrics IPC to see exactly what
-they exchange. Bytes are forwarded unchanged the moment they arrive, in both directions
-(no reframing: each direction's bytes are *also* fed to a
-:class:`~mmkuka._trace.WireTracer`, which frames and decodes them only for the log).
-Every record goes to a JSON Lines trace (:mod:`mmkuka._trace`) and to an optional
-callback (the command line prints it).
+they exchange. Bytes are forwarded unchanged, in both directions (no reframing: each
+direction's bytes are *also* fed to a :class:`~mmkuka._trace.WireTracer`, which frames
+and decodes them only for the log). Every record goes to a JSON Lines trace
+(:mod:`mmkuka._trace`) and to an optional callback (the command line prints it).
 
 Design:
 
+* durable log: a chunk is fed to the tracer (which writes and flushes every record it
+  completes) *before* it is forwarded, so a record is on disk before its last byte
+  reaches the other side: a ``kill -9`` at any moment loses no forwarded record. The
+  callback runs on its own thread behind a bounded queue, so a slow terminal never
+  holds up the bytes (records it cannot keep up with are skipped for it, counted and
+  logged; the log file has them all);
 * threads: one accept thread, and per connection two pumps (robot->server runs in the
   connection's thread, server->robot in a helper), so a slow reader in one direction
-  never stalls the other;
-* bounded: at most ``max_connections`` relayed at once (a connection beyond that is
-  closed at once and recorded as an ``error``); the target connect is bounded by
-  ``connect_timeout`` and a refused or unreachable target closes the robot's
-  connection right away;
+  never stalls the other. An idle pump sleeps until its next deadline: no polling;
+* idle timeout: a connection with no byte in either direction for ``idle_timeout``
+  seconds is closed, both legs (a peer that vanished without FIN frees its slot);
+* bounded: at most ``max_connections`` relayed at once. At the limit, a new connection
+  takes the place of the one silent longest, which is closed: idle or dead peers can
+  never lock a robot out. These evictions are logged rate-limited
+  (:mod:`mmkuka._ratelimit`). The target connect is bounded by ``connect_timeout``;
+  a refused or unreachable target closes the robot's connection right away;
 * half-close: when one side shuts down its sending half, the proxy shuts down the
   same half towards the other side (``shutdown(SHUT_WR)``) and keeps relaying the
   other direction, for at most ``half_close_timeout`` seconds;
@@ -24,11 +32,12 @@ Design:
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import itertools
 import logging
+import math
 import os
+import queue
 import selectors
 import socket
 import threading
@@ -37,19 +46,29 @@ from collections.abc import Sequence
 from typing import Any
 
 from mmkuka._net import is_loopback
-from mmkuka._trace import RecordSink, TraceWriter, WireTracer, now
+from mmkuka._ratelimit import RateLimitedLog
+from mmkuka._trace import RecordSink, TraceWriter, WireTracer, make_record
 from mmkuka.protocol._framing import DEFAULT_EOS
 from mmkuka.protocol.profile import WireProfile
 
-__all__ = ["Proxy", "is_loopback", "parse_address"]
+__all__ = ["DEFAULT_IDLE_TIMEOUT_S", "Proxy", "is_loopback", "parse_address"]
 
 log = logging.getLogger("mmkuka.proxy")
 
-# How often a blocked pump wakes to check for stop/half-close deadlines. Data is
-# forwarded as soon as the selector reports it, so this adds no latency.
-_POLL_S = 0.25
+DEFAULT_IDLE_TIMEOUT_S = 60.0
+"""Seconds a relayed connection may stay silent both ways before the proxy closes it.
+
+Longer than any pause of a well-behaved robot (a calibration move plus its Wait_time, a
+long Mech-MSR run before the 802 reply), short enough that a vanished peer's slot is
+free within a minute even when nobody else needs it."""
+
+# An idle pump wakes at its idle deadline; this cap only bounds the cost of a missed
+# wake-up (there is none by design: stop, eviction and failures shut the sockets down).
+_MAX_WAIT_S = 30.0
 _CHUNK = 65536
 _ARROWS = {"request": "robot>server", "reply": "server>robot"}
+_DISPLAY_QUEUE = 10_000  # records waiting for the on_record callback
+_MIN_CLOSING = 64  # evicted relays allowed to wind down at once (at least)
 
 
 def parse_address(text: str, *, default_host: str = "127.0.0.1") -> tuple[str, int]:
@@ -83,6 +102,44 @@ def _abort(sock: socket.socket) -> None:
         sock.shutdown(socket.SHUT_RDWR)
 
 
+class _Display:
+    """Calls ``on_record`` from its own thread, so a slow terminal never stalls a relay.
+
+    Records queue up to a bound; past it they are skipped for the callback (never for
+    the log file), counted, and logged rate-limited.
+    """
+
+    def __init__(self, on_record: RecordSink) -> None:
+        self.on_record = on_record
+        self.queue: queue.Queue[dict[str, Any] | None] = queue.Queue(_DISPLAY_QUEUE)
+        self.skipped = RateLimitedLog(log, "record(s) not shown: the display fell behind")
+        self.thread = threading.Thread(target=self._run, name="mmkuka-proxy-display", daemon=True)
+        self.thread.start()
+
+    def put(self, record: dict[str, Any]) -> None:
+        try:
+            self.queue.put_nowait(record)
+        except queue.Full:
+            self.skipped.event(
+                "record(s) not shown: the display fell %d records behind (the log has "
+                "them all)", _DISPLAY_QUEUE,
+            )  # fmt: skip
+
+    def _run(self) -> None:
+        while (record := self.queue.get()) is not None:
+            try:
+                self.on_record(record)
+            except Exception:  # a display problem must not stop the trace
+                log.exception("proxy record callback failed")
+
+    def close(self, timeout: float) -> None:
+        """Show what is queued (for at most ``timeout`` seconds), then end the thread."""
+        with contextlib.suppress(queue.Full):
+            self.queue.put(None, timeout=timeout)
+        self.thread.join(timeout)
+        self.skipped.close()
+
+
 class _Relay:
     """One relayed connection: the robot's socket, the server's socket, two pumps."""
 
@@ -94,16 +151,30 @@ class _Relay:
         self.server: socket.socket | None = None
         self.sent = {"request": 0, "reply": 0}
         self.first_eof: str | None = None
-        self.half_closed_at: float | None = None
-        self.failed = False
         self.lock = threading.Lock()
-        self.noted: collections.deque[tuple[str, bytes, float]] = collections.deque()
-        self.drain_lock = threading.Lock()
+        # Set (with a reason for the close note) when the relay must end: a pump
+        # failed, the connection was idle, or it was evicted to make room.
+        self.failed = False
+        self.ended: str | None = None
+        self.pumps_done = threading.Event()  # the second pump finished
+        self.pumps_left = 2
+        # Written by both pumps (a float store is atomic); read by the eviction choice.
+        self.last_active = time.monotonic()
 
     def abort(self) -> None:
         _abort(self.robot)
         if self.server is not None:
             _abort(self.server)
+
+    def end(self, reason: str) -> bool:
+        """Make both pumps stop; False if the relay was already ending."""
+        with self.lock:
+            first = not self.failed
+            self.failed = True
+            if first:
+                self.ended = reason
+        self.abort()
+        return first
 
     def run(self) -> None:
         proxy, tracer = self.proxy, self.proxy.tracer
@@ -112,7 +183,8 @@ class _Relay:
         try:
             server = socket.create_connection(proxy.target, timeout=proxy.connect_timeout)
         except OSError as exc:
-            log.warning("#%d: cannot connect to target %s: %s", self.conn, target, exc)
+            # One record (shown once on the terminal); the log line only with -v.
+            log.info("#%d: cannot connect to target %s: %s", self.conn, target, exc)
             tracer.event(
                 self.conn, self.peer, "error", error=f"cannot connect to target {target}: {exc}"
             )
@@ -122,7 +194,7 @@ class _Relay:
         server.settimeout(None)
         _nodelay(server)
         self.server = server
-        if proxy.stopping.is_set():
+        if proxy.stopping.is_set() or self.failed:  # stopped or evicted while connecting
             self.abort()
         helper = threading.Thread(
             target=self.pump, args=(server, self.robot, "reply"),
@@ -138,40 +210,65 @@ class _Relay:
             note = f"robot sent {self.sent['request']} B, server sent {self.sent['reply']} B"
             if self.first_eof:
                 note += f"; {self.first_eof} finished sending first"
+            if self.ended:
+                note += f"; {self.ended}"
             tracer.close(self.conn, self.peer, note=note)
 
     def _readable(self, src: socket.socket, wait: selectors.BaseSelector) -> bool:
         """Wait until ``src`` has data or EOF; False when the relay must end instead."""
         proxy = self.proxy
+        idle = proxy.idle_timeout
         while True:
             if proxy.stopping.is_set() or self.failed:
                 return False
-            with self.lock:
-                since = self.half_closed_at
-            if since is not None and time.monotonic() - since > proxy.half_close_timeout:
-                log.info("#%d: half-close timeout; closing", self.conn)
-                return False
-            if wait.select(_POLL_S):
+            timeout = _MAX_WAIT_S
+            if idle is not None:
+                left = self.last_active + idle - time.monotonic()
+                if left <= 0:
+                    self._idle()
+                    return False
+                timeout = min(timeout, left)
+            if wait.select(timeout):
                 return True
+
+    def _idle(self) -> None:
+        reason = f"idle timeout: no byte either way for {self.proxy.idle_timeout:g} s"
+        if self.end(reason):  # both pumps may notice; one record
+            log.info("#%d: %s; closed", self.conn, reason)
+            self.proxy.tracer.event(self.conn, self.peer, "error", error=reason)
 
     def pump(self, src: socket.socket, dst: socket.socket, direction: str) -> None:
         """Copy ``src`` to ``dst`` until EOF, then propagate the half-close."""
-        # A selector, not select.select(): that one fails for descriptors >= FD_SETSIZE.
-        with selectors.DefaultSelector() as wait:
-            wait.register(src, selectors.EVENT_READ)
-            finished = self._copy(src, dst, direction, wait)
-        self._drain()  # whatever was noted is logged on every path
-        if not finished:
-            self.abort()  # stop, failure or half-close timeout: end both pumps
-            return
-        side = "robot" if direction == "request" else "server"
-        with self.lock:
-            if self.first_eof is None:
-                self.first_eof = side
-                self.half_closed_at = time.monotonic()
-        self.proxy.tracer.event(self.conn, self.peer, "eof", note=f"{side} finished sending")
-        with contextlib.suppress(OSError):
-            dst.shutdown(socket.SHUT_WR)
+        first = False
+        try:
+            # A selector, not select.select(): that one fails for descriptors >= FD_SETSIZE.
+            with selectors.DefaultSelector() as wait:
+                wait.register(src, selectors.EVENT_READ)
+                finished = self._copy(src, dst, direction, wait)
+            if not finished:
+                self.end("")  # stop, failure, idle or eviction: end both pumps
+                return
+            side = "robot" if direction == "request" else "server"
+            with self.lock:
+                first = self.first_eof is None
+                if first:
+                    self.first_eof = side
+            self.proxy.tracer.event(self.conn, self.peer, "eof", note=f"{side} finished sending")
+            with contextlib.suppress(OSError):
+                dst.shutdown(socket.SHUT_WR)
+        finally:
+            with self.lock:
+                self.pumps_left -= 1
+                if self.pumps_left == 0:
+                    self.pumps_done.set()
+        # Half-closed: the other direction may go on, for half_close_timeout at most.
+        timeout = self.proxy.half_close_timeout
+        if (
+            first
+            and not self.pumps_done.wait(timeout)
+            and self.end(f"half-closed for {timeout:g} s")
+        ):
+            log.info("#%d: half-close timeout; closing", self.conn)
 
     def _copy(
         self,
@@ -187,38 +284,30 @@ class _Relay:
                 if not data:
                     if self.proxy.stopping.is_set() or self.failed:
                         return False  # the EOF is our own abort(), not the peer's
-                    self._note(direction, b"")
+                    self._record(direction, b"")
                     return True
-                self._note(direction, data)
-                dst.sendall(data)  # forward before logging: the log must not delay the bytes
+                self.last_active = time.monotonic()
+                # Logged (written and flushed) before a byte of it is forwarded: a
+                # record completed by this chunk is on disk before its end reaches the
+                # other side. And a reply can only come after its request was
+                # forwarded, so the log keeps the order of cause and effect.
+                self._record(direction, data)
+                dst.sendall(data)
                 self.sent[direction] += len(data)
-                self._drain()
             return False
         except OSError as exc:
             if not self.proxy.stopping.is_set() and not self.failed:
                 where = _ARROWS[direction]
                 log.info("#%d: %s failed: %s", self.conn, where, exc)
-                self._drain()
                 self.proxy.tracer.event(self.conn, self.peer, "error", error=f"{where}: {exc}")
-            self.failed = True
+            self.end("")
             return False
 
-    def _note(self, direction: str, data: bytes) -> None:
-        # Before forwarding, only a timestamp and an append (atomic on a deque): the
-        # chunk's place in the log is fixed here, so a reply, which can only arrive
-        # after its request was forwarded, is always logged after that request, even
-        # though each direction is logged by its own thread after forwarding.
-        self.noted.append((direction, data, time.time()))
-
-    def _drain(self) -> None:
-        tracer = self.proxy.tracer
-        with self.drain_lock:
-            while self.noted:
-                direction, data, when = self.noted.popleft()
-                try:
-                    tracer.feed(self.conn, self.peer, direction, data, ts=now(when))
-                except Exception:  # the log must never stop the relay
-                    log.exception("#%d: recording %s bytes failed", self.conn, direction)
+    def _record(self, direction: str, data: bytes) -> None:
+        try:
+            self.proxy.tracer.feed(self.conn, self.peer, direction, data)
+        except Exception:  # the log must never stop the relay (a full disk, ...)
+            log.exception("#%d: recording %s bytes failed", self.conn, direction)
 
 
 class Proxy:
@@ -235,16 +324,25 @@ class Proxy:
             and closed by :meth:`stop`, a writer is left open for its owner.
         profile: wire profile used to decode records for the log (path, object or
             ``None`` for the default). Decoding never changes the forwarded bytes.
-        on_record: called with every trace record (from relay threads).
-        max_connections: most connections relayed at once.
+        on_record: called with every trace record, in order, from one display thread
+            (never from a relay: a slow callback cannot delay the bytes). If it falls
+            more than 10,000 records behind, later records are skipped for it (counted
+            and logged; the log file still has them). Refusals at the limit are not
+            passed to it (they are logged, rate-limited, and written to the log file).
+        max_connections: most connections relayed at once; at the limit a new one
+            replaces the one silent longest, which is closed.
         connect_timeout: seconds to connect to the target before giving up.
         half_close_timeout: seconds a connection may stay half-closed.
+        idle_timeout: seconds a connection may pass with no byte in either direction
+            before it is closed (default :data:`DEFAULT_IDLE_TIMEOUT_S`); ``None``
+            never closes an idle connection (only an eviction at the limit does).
         eos, limit: framing for the log (end strings, most bytes per record).
 
     Use as a context manager, or call :meth:`start` and :meth:`stop`. Thread-safe.
 
     Raises:
-        ValueError: an empty listen host, a bad listen port, or a limit below 1.
+        ValueError: an empty listen host, a bad listen port, a limit below 1, or a
+            timeout that is not a finite number of seconds > 0.
     """
 
     def __init__(
@@ -258,6 +356,7 @@ class Proxy:
         max_connections: int = 64,
         connect_timeout: float = 2.0,
         half_close_timeout: float = 10.0,
+        idle_timeout: float | None = DEFAULT_IDLE_TIMEOUT_S,
         eos: Sequence[bytes] = DEFAULT_EOS,
         limit: int = 65534,
     ) -> None:
@@ -277,26 +376,43 @@ class Proxy:
             raise ValueError(f"max_connections={max_connections!r} must be >= 1")
         if not connect_timeout > 0 or not half_close_timeout > 0:
             raise ValueError("connect_timeout and half_close_timeout must be > 0 seconds")
+        if idle_timeout is not None and not (
+            isinstance(idle_timeout, (int, float)) and 0 < idle_timeout < math.inf
+        ):
+            raise ValueError(
+                f"idle_timeout={idle_timeout!r} must be a number of seconds > 0, or None"
+            )
         self.listen = (host, port)
         self.target = target
         self.target_text = f"{target[0]}:{target[1]}"
         self.max_connections = max_connections
         self.connect_timeout = connect_timeout
         self.half_close_timeout = half_close_timeout
+        self.idle_timeout = None if idle_timeout is None else float(idle_timeout)
         self._log_arg = log
         self._writer: TraceWriter | None = log if isinstance(log, TraceWriter) else None
         self._owns_writer = False
+        self._on_record = on_record
+        self._display: _Display | None = None
         # The profile is loaded here so that a bad profile fails before anything listens.
         self.tracer = WireTracer(
-            self._writer, source="proxy", profile=profile, eos=eos, limit=limit,
-            on_record=on_record,
-        )  # fmt: skip
+            self._writer, source="proxy", profile=profile, eos=eos, limit=limit
+        )
+        # A flood of connections must not become a flood of log lines. (``log`` is the
+        # trace-file argument here; the module logger is named.)
+        logger = logging.getLogger("mmkuka.proxy")
+        self._evictions = RateLimitedLog(
+            logger, "connection(s) made room at max_connections by closing the one silent longest"
+        )
+        self._refusals = RateLimitedLog(logger, "connection(s) refused at max_connections")
         self.stopping = threading.Event()
         self._sock: socket.socket | None = None
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
         self._accept_thread: threading.Thread | None = None
         self._relays: dict[int, tuple[_Relay, threading.Thread]] = {}
+        # Evicted relays still winding down (their threads end within moments).
+        self._evicted: dict[int, tuple[_Relay, threading.Thread]] = {}
         self._lock = threading.Lock()
         self._ids = itertools.count(1)
         self.address: tuple[str, int] | None = None
@@ -326,6 +442,9 @@ class Proxy:
             self._writer = TraceWriter(self._log_arg)  # type: ignore[arg-type]
             self._owns_writer = True
             self.tracer.writer = self._writer
+        if self._on_record is not None:
+            self._display = _Display(self._on_record)
+            self.tracer.on_record = self._display.put
         host, port = self.listen
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         try:
@@ -386,21 +505,45 @@ class Proxy:
         thread = threading.Thread(
             target=self._run_relay, args=(relay,), name=f"mmkuka-proxy-{conn}", daemon=True
         )
+        victim: _Relay | None = None
         with self._lock:
             full = len(self._relays) >= self.max_connections
-            if not full:
+            # Evicted relays end within moments; should they pile up (a flood while
+            # the target is slow to connect), refuse rather than grow without bound.
+            refuse = full and len(self._evicted) >= max(self.max_connections, _MIN_CLOSING)
+            if full and not refuse:
+                victim = min((r for r, _ in self._relays.values()), key=_silence_start)
+                self._evicted[victim.conn] = self._relays.pop(victim.conn)
+            if not refuse:
                 self._relays[conn] = (relay, thread)
-        if full:
-            log.warning(
-                "#%d from %s refused: %d connections open", conn, peer, self.max_connections
-            )
-            robot.close()
-            self.tracer.event(
-                conn, peer, "error",
-                error=f"refused: already relaying max_connections={self.max_connections}",
-            )  # fmt: skip
+        if refuse:
+            self._refuse(robot, conn, peer)
             return
+        if victim is not None:
+            silent = time.monotonic() - victim.last_active
+            victim.end(f"closed to make room for #{conn} (silent for {silent:.1f} s)")
+            self._evictions.event(
+                "#%d from %s: %d connections open (max_connections); closed #%d from %s, "
+                "silent for %.1f s, to make room",
+                conn, peer, self.max_connections, victim.conn, victim.peer, silent,
+            )  # fmt: skip
         thread.start()
+
+    def _refuse(self, robot: socket.socket, conn: int, peer: str) -> None:
+        robot.close()
+        self._refusals.event(
+            "#%d from %s refused: %d connections open and %d still closing",
+            conn, peer, self.max_connections, max(self.max_connections, _MIN_CLOSING),
+        )  # fmt: skip
+        writer = self._writer
+        if writer is not None:  # in the log file, not on the display: a flood stays quiet
+            try:
+                writer.write(make_record(
+                    source="proxy", conn=conn, peer=peer, direction="error",
+                    error=f"refused: already relaying max_connections={self.max_connections}",
+                ))  # fmt: skip
+            except (OSError, ValueError):
+                log.exception("#%d: recording the refusal failed", conn)
 
     def _run_relay(self, relay: _Relay) -> None:
         try:
@@ -411,6 +554,7 @@ class Proxy:
         finally:
             with self._lock:
                 self._relays.pop(relay.conn, None)
+                self._evicted.pop(relay.conn, None)
 
     def stop(self, timeout: float = 3.0) -> None:
         """Stop accepting, end every relayed connection, close the log; idempotent."""
@@ -426,12 +570,18 @@ class Proxy:
                 sock.close()
         self._sock = self._wake_r = self._wake_w = None
         with self._lock:
-            relays = list(self._relays.values())
+            relays = list(self._relays.values()) + list(self._evicted.values())
         for relay, _ in relays:
             relay.abort()
         deadline = time.monotonic() + timeout
         for _, thread in relays:
             thread.join(max(0.0, deadline - time.monotonic()))
+        self._evictions.close()
+        self._refusals.close()
+        if self._display is not None:
+            self._display.close(max(0.5, deadline - time.monotonic()))
+            self._display = None
+            self.tracer.on_record = None
         self._close_writer()
 
     def _close_writer(self) -> None:
@@ -446,3 +596,7 @@ class Proxy:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def _silence_start(relay: _Relay) -> float:
+    return relay.last_active

@@ -1,15 +1,18 @@
 """``mmkuka proxy``: a transparent, recording relay between a robot and a server.
 
 Point the robot (or any mmkuka script) at the proxy and the proxy at the server. Bytes
-are forwarded unchanged the moment they arrive, both ways; every record is written to
-the ``--log`` JSON Lines trace (flushed per line) and printed as one readable line. A
-record the profile cannot decode is marked ``[UNDECODED: reason]``: that is where the
-real server differs from the assumed wire profile.
+are forwarded unchanged, both ways; every record is written to the ``--log`` JSON Lines
+trace, flushed before it is forwarded (a kill at any moment loses no forwarded record),
+and printed as one readable line. A record the profile cannot decode is marked
+``[UNDECODED: reason]``: that is where the real server differs from the assumed wire
+profile. A connection silent both ways for ``--idle-timeout`` seconds is closed, and at
+``--max-connections`` a new connection replaces the one silent longest.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -19,16 +22,18 @@ from types import FrameType
 from typing import Any
 
 from mmkuka._errors import ConfigError
-from mmkuka._proxy import Proxy, is_loopback, parse_address
-from mmkuka._trace import format_record
+from mmkuka._proxy import DEFAULT_IDLE_TIMEOUT_S, Proxy, is_loopback, parse_address
+from mmkuka._trace import RECORD_DIRECTIONS, RecordSink, format_record
 
 __all__ = ["listen_warning", "register", "run", "serve"]
 
 _EPILOG = """\
-terminal output, one line per record:
+terminal output, one line per record, and one per failure:
   12:00:00.123 #3 robot>server 802,1,1\\r\\n  MSR_Measure_Feature RobotID=1 Index_Num=1
   12:00:00.125 #3 server>robot 802,8101\\r\\n  MSR_Measure_Feature status 8101 OK (...)
   12:00:00.130 #4 server>robot 803,8102,1\\r  [UNDECODED: reason]
+  12:00:01.000 #5 error 10.0.0.7:50123 [ERROR: cannot connect to target ...]
+connection events (open, eof, close) are in the --log file; --events prints them too.
 
 exit status: 0 after Ctrl-C / SIGTERM / --duration; 2 for a usage, address,
 profile or log file error.
@@ -69,6 +74,14 @@ def register(subparsers: Any) -> None:
         help="seconds to connect to the server (default: %(default)s)",
     )  # fmt: skip
     parser.add_argument(
+        "--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT_S, metavar="SECONDS",
+        help="close a connection silent both ways for this long (default: %(default)g)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--events", action="store_true",
+        help="also print connection events (open, eof, close), not only records and failures",
+    )  # fmt: skip
+    parser.add_argument(
         "--duration", type=float, metavar="SECONDS",
         help="stop after this long (default: run until Ctrl-C or SIGTERM)",
     )  # fmt: skip
@@ -85,8 +98,14 @@ def listen_warning(host: str) -> str | None:
     )
 
 
-def _print_record(record: dict[str, Any]) -> None:
-    print(format_record(record), flush=True)
+def _printer(events: bool) -> RecordSink:
+    """The terminal's record sink: records and failures; connection events if asked."""
+
+    def show(record: dict[str, Any]) -> None:
+        if events or record.get("dir") in RECORD_DIRECTIONS or record.get("dir") == "error":
+            print(format_record(record), flush=True)
+
+    return show
 
 
 def serve(
@@ -115,14 +134,19 @@ def serve(
     if args.max_connections < 1 or not args.connect_timeout > 0:
         print("mmkuka proxy: --max-connections and --connect-timeout must be > 0", file=sys.stderr)
         return 2
+    idle = getattr(args, "idle_timeout", DEFAULT_IDLE_TIMEOUT_S)
+    if not 0 < idle < math.inf:
+        print(f"mmkuka proxy: --idle-timeout {idle:g} must be seconds > 0", file=sys.stderr)
+        return 2
     warning = listen_warning(listen[0])
     if warning:
         print(warning, file=sys.stderr, flush=True)
     try:
         proxy = Proxy(
             listen, target, log=args.log, profile=args.profile,
-            on_record=None if args.quiet else _print_record,
+            on_record=None if args.quiet else _printer(getattr(args, "events", False)),
             max_connections=args.max_connections, connect_timeout=args.connect_timeout,
+            idle_timeout=idle,
         )  # fmt: skip
         proxy.start()
     except (ConfigError, ValueError) as exc:

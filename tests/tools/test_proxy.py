@@ -286,7 +286,9 @@ def test_target_down_closes_the_robot_connection_promptly() -> None:
     assert "cannot connect to target" in records[1]["error"]
 
 
-def test_connections_beyond_the_limit_are_closed_at_once(line_server: Server) -> None:
+def test_at_the_limit_a_new_connection_replaces_the_one_silent_longest(
+    line_server: Server,
+) -> None:
     records: list[dict[str, Any]] = []
     with Proxy(target=("127.0.0.1", line_server.port), max_connections=1,
                on_record=records.append) as proxy:  # fmt: skip
@@ -294,13 +296,13 @@ def test_connections_beyond_the_limit_are_closed_at_once(line_server: Server) ->
         first.sendall(b"800,1,1\r\n")
         assert recv_exactly(first, 10) == b"800,8105\r\n"
         second = connect(proxy.port)
-        assert recv_all(second, timeout=3) == b""
-        first.sendall(b"802,1,1\r\n")  # the first still works
-        assert recv_exactly(first, 10) == b"802,8101\r\n"
+        second.sendall(b"802,1,1\r\n")  # served: the first made room
+        assert recv_exactly(second, 10) == b"802,8101\r\n"
+        assert recv_all(first, timeout=3) == b""
         first.close()
         second.close()
-    refused = [r for r in records if r["dir"] == "error"]
-    assert len(refused) == 1 and "max_connections=1" in refused[0]["error"]
+    closes = [r for r in records if r["dir"] == "close" and r["conn"] == 1]
+    assert len(closes) == 1 and "closed to make room for #2" in closes[0]["note"]
 
 
 def test_stop_ends_open_connections_and_flushes_the_log(
