@@ -17,8 +17,11 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
+from typing import Any
 
+from mmkuka._proxy import Proxy
 from mmkuka._trace import read_trace
 from mmkuka.emulator import Emulator
 
@@ -121,3 +124,26 @@ def test_a_target_that_is_down_is_reported_once() -> None:
                         failures[0]), failures  # fmt: skip
     assert err == []  # no WARNING log line besides the record
     assert out[1:-1] == failures
+
+
+def test_a_stuck_record_callback_never_holds_up_the_bytes(tmp_path: Path) -> None:
+    # A terminal that does not keep up (a paused pager, a slow ssh link) is the
+    # callback blocking: the relay must go on forwarding, and the log file stays whole.
+    release = threading.Event()
+    seen: list[dict[str, Any]] = []
+
+    def stuck(record: dict[str, Any]) -> None:
+        release.wait(30)
+        seen.append(record)
+
+    log = tmp_path / "stuck.jsonl"
+    with Emulator(host=HOST) as emulator:
+        proxy = Proxy(target=(HOST, emulator.port), log=log, on_record=stuck).start()
+        try:
+            for _ in range(5):
+                assert ask(proxy.port, b"800,1,1") == b"800,8105\r\n"
+            assert sum(1 for r in read_trace(log) if r["dir"] == "reply") == 5
+        finally:
+            release.set()
+            proxy.stop()
+    assert [r["dir"] for r in seen] == [r["dir"] for r in read_trace(log)]
