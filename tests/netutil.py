@@ -3,20 +3,30 @@
 from __future__ import annotations
 
 import contextlib
+import os
+import re
 import socket
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+_LISTENING = re.compile(r"listening on \[?[0-9a-fA-F.:]+\]?:(\d+)")
 
 
 class LineServer:
     """Answers each CR- or LF-terminated line with ``respond(line)``; records raw bytes.
 
-    One thread per connection; every wait is bounded (5 s socket timeout, 1000 reads).
+    One thread per connection; every wait is bounded (5 s socket timeout, ``max_reads``
+    reads per connection).
     """
 
-    def __init__(self, respond: Callable[[bytes], bytes | None]) -> None:
+    def __init__(self, respond: Callable[[bytes], bytes | None], *, max_reads: int = 1000) -> None:
         self.respond = respond
+        self.max_reads = max_reads
         self.sock = socket.create_server(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self.connections = 0
@@ -45,7 +55,7 @@ class LineServer:
         conn.settimeout(5)
         buf = b""
         with conn:
-            for _ in range(1000):
+            for _ in range(self.max_reads):
                 try:
                     data = conn.recv(4096)
                 except OSError:
@@ -95,3 +105,60 @@ def closed_by_peer(sock: socket.socket, timeout: float = 10.0) -> bool:
         except TimeoutError:
             return False
     return False
+
+
+def read_reply(sock: socket.socket) -> bytes:
+    """Read up to the first CR LF (at most 100 reads); the bytes, terminator included."""
+    data = b""
+    for _ in range(100):
+        if data.endswith(b"\r\n"):
+            break
+        chunk = sock.recv(4096)
+        if not chunk:
+            break
+        data += chunk
+    return data
+
+
+def ask(port: int, line: bytes, timeout: float = 5.0) -> bytes:
+    """One KUKA-style exchange on 127.0.0.1: connect, send ``line`` CR LF, read the reply
+    line, close. Returns the reply without surrounding whitespace."""
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout) as sock:
+        sock.sendall(line + b"\r\n")
+        return read_reply(sock).strip()
+
+
+def wait_for(predicate: Callable[[], bool], timeout: float = 10.0) -> bool:
+    """Poll ``predicate`` every 10 ms until it holds or ``timeout`` passes."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+@contextlib.contextmanager
+def mmkuka_server(
+    *args: str, stderr: int | None = subprocess.PIPE
+) -> Iterator[tuple[subprocess.Popen[bytes], int]]:
+    """Run ``python -m mmkuka ARGS`` (the emulator or the proxy) from this checkout.
+
+    Reads stdout up to the ``listening on HOST:PORT`` line and yields ``(process,
+    port)``; a process still running at the end is killed (bounded waits).
+    """
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mmkuka", *args],
+        stdout=subprocess.PIPE, stderr=stderr, stdin=subprocess.DEVNULL, env=env, cwd=REPO,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline().decode()
+        match = _LISTENING.search(first)
+        assert match, f"no 'listening on' line: {first!r}"
+        yield proc, int(match.group(1))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)

@@ -10,11 +10,11 @@ disagreed. Now every number of an item must lie within +-``MAX_ITEM_VALUE``, so 
 from __future__ import annotations
 
 import json
-import socket
 from pathlib import Path
 from typing import Any
 
 import pytest
+from netutil import ask
 
 from mmkuka._errors import ConfigError
 from mmkuka.emulator import Emulator, cell_from_mapping, load_cell
@@ -31,18 +31,6 @@ def item(**values: Any) -> dict[str, Any]:
 
 def cell_with(entry: dict[str, Any]) -> dict[str, Any]:
     return {"parts": {"1": {"features": {"1": {"items": [entry]}}}}}
-
-
-def ask(port: int, line: bytes) -> bytes:
-    with socket.create_connection((HOST, port), timeout=5) as sock:
-        sock.sendall(line + b"\r\n")
-        data = b""
-        while not data.endswith(b"\r\n"):
-            chunk = sock.recv(4096)
-            if not chunk:
-                break
-            data += chunk
-        return data.strip()
 
 
 @pytest.mark.parametrize(

@@ -28,7 +28,7 @@ import tracemalloc
 from collections.abc import Callable, Iterator
 
 import pytest
-from netutil import closed_by_peer
+from netutil import closed_by_peer, wait_for
 
 from mmkuka._config import bundled_config_path
 from mmkuka._krl import MM_Init_Socket
@@ -48,15 +48,6 @@ pytestmark = pytest.mark.skipif(not HAS_PROC_FD, reason="counts fds in /proc/sel
 def counts() -> tuple[int, int]:
     """(threads, open file descriptors) of this process."""
     return threading.active_count(), len(os.listdir("/proc/self/fd"))
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
 
 
 def robot_cycle(emulator: Emulator, sn: str) -> None:
@@ -121,7 +112,7 @@ def no_leaks() -> Iterator[None]:
     """The test leaves no extra thread or fd behind (checked after its emulator stopped)."""
     before = counts()
     yield
-    assert wait_until(lambda: counts() == before), (counts(), before)
+    assert wait_for(lambda: counts() == before), (counts(), before)
 
 
 @contextlib.contextmanager
@@ -142,8 +133,8 @@ def fd_room(needed: int) -> Iterator[None]:
 
 def after_attack(emulator: Emulator, baseline: tuple[int, int]) -> None:
     """The attack's connections are gone and the process is back to its baseline."""
-    assert wait_until(lambda: emulator.connections == 0), emulator.connections
-    assert wait_until(lambda: counts() == baseline), (counts(), baseline)
+    assert wait_for(lambda: emulator.connections == 0), emulator.connections
+    assert wait_for(lambda: counts() == baseline), (counts(), baseline)
 
 
 # -- 500 idle connections --------------------------------------------------------------
@@ -160,10 +151,10 @@ def test_500_idle_connections_held_while_a_robot_is_served(no_leaks: None) -> No
         try:
             for _ in range(IDLE):
                 idle.append(socket.create_connection((HOST, emulator.port), timeout=10))
-            assert wait_until(lambda: emulator.connections == IDLE), emulator.connections
+            assert wait_for(lambda: emulator.connections == IDLE), emulator.connections
             robot_cycle(emulator, "IDLE500")
             # The idle ones were held all along (not dropped to make room).
-            assert wait_until(lambda: emulator.connections == IDLE), emulator.connections
+            assert wait_for(lambda: emulator.connections == IDLE), emulator.connections
         finally:
             for sock in idle:
                 sock.close()
@@ -179,7 +170,7 @@ def test_500_idle_connections_are_dropped_at_the_idle_timeout(no_leaks: None) ->
                 idle.append(socket.create_connection((HOST, emulator.port), timeout=10))
             robot_cycle(emulator, "IDLEDROP")
             # Nobody closes them here: the emulator does, at its idle timeout.
-            assert wait_until(lambda: emulator.connections == 0, timeout=20), emulator.connections
+            assert wait_for(lambda: emulator.connections == 0, timeout=20), emulator.connections
             assert all(closed_by_peer(sock, timeout=5) for sock in idle)
         finally:
             for sock in idle:
@@ -403,7 +394,7 @@ def test_half_open_reset_and_vanished_clients(no_leaks: None) -> None:
             robot_cycle(emulator, "HALFOPEN")
             # The emulator ends every one of them by itself: the half-closed ones at
             # their EOF, the silent ones at the idle timeout; our sockets stay open.
-            assert wait_until(lambda: emulator.connections == 0, timeout=idle_timeout + 15)
+            assert wait_for(lambda: emulator.connections == 0, timeout=idle_timeout + 15)
             answered = [s for i, s in enumerate(kept) if i % 4 == 0]
             for sock in answered:  # kind 1 got its reply before the close
                 sock.settimeout(5)

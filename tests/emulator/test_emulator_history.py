@@ -36,6 +36,7 @@ from typing import Any
 
 import attrs
 import pytest
+from netutil import wait_for
 
 from mmkuka._errors import ConfigError
 from mmkuka._trace import read_trace
@@ -63,15 +64,6 @@ CYCLE: list[tuple[bytes, bytes]] = [
 
 
 # -- helpers ---------------------------------------------------------------------------
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 def read_line(sock: socket.socket) -> bytes:
@@ -126,7 +118,7 @@ def reference() -> PartRecord:
 
 def assert_cycle_done(emulator: Emulator, reference: PartRecord) -> None:
     """Exactly one part in the history, equal to the clean run's; nothing left open."""
-    assert wait_until(lambda: emulator.connections == 0)
+    assert wait_for(lambda: emulator.connections == 0)
     (record,) = emulator.history
     assert essence(record) == reference
     assert emulator.open_tasks == {}
@@ -156,7 +148,7 @@ def test_disconnect_right_after_sending_loses_nothing(
                     held.append(sock)
                 # Executed although nobody reads the reply (a lost request would
                 # never show up here).
-                assert wait_until(lambda n=i + 1: len(emulator.exchanges) == n)  # type: ignore[misc]
+                assert wait_for(lambda n=i + 1: len(emulator.exchanges) == n)  # type: ignore[misc]
             assert_cycle_done(emulator, reference)
     finally:
         for sock in held:
@@ -180,7 +172,7 @@ def test_disconnect_in_the_middle_of_a_line_changes_nothing(
                 before = snapshot(emulator)
                 abandon(emulator.port, line[: len(line) // 2 + 1], how)
                 # The emulator has read the half line and seen the client go.
-                assert wait_until(lambda n=i + 1: closes(trace) == n)  # type: ignore[misc]
+                assert wait_for(lambda n=i + 1: closes(trace) == n)  # type: ignore[misc]
                 assert snapshot(emulator) == before  # the cut request did nothing
                 assert len(emulator.exchanges) == i
             assert ask(emulator.port, line) == reply  # sent again, whole: done once
@@ -202,13 +194,13 @@ def test_pipelined_cycle_cut_off_while_the_emulator_is_busy_is_executed_whole(
         try:
             sock.sendall(b"".join(lines[:2]))
             assert read_line(sock) == b"800,8105"
-            assert wait_until(lambda: len(emulator.exchanges) >= 1)
+            assert wait_for(lambda: len(emulator.exchanges) >= 1)
             time.sleep(0.1)  # the emulator sits in the 801 delay now
             sock.sendall(b"".join(lines[2:]))
             time.sleep(0.1)
         finally:
             sock.close()
-        assert wait_until(lambda: len(emulator.exchanges) == len(CYCLE)), emulator.exchanges
+        assert wait_for(lambda: len(emulator.exchanges) == len(CYCLE)), emulator.exchanges
         assert_cycle_done(emulator, reference)
 
 
@@ -273,7 +265,7 @@ def test_99_concurrent_parts_with_random_deviations_never_mix() -> None:
                     # Two thirds of the robots vanish right after sending 803 (close or
                     # reset), then wait until the task is closed, as a retry would.
                     abandon(port, line + b"\r\n", "reset" if p % 3 == 1 else "close")
-                    assert wait_until(lambda: p not in emulator.open_tasks)
+                    assert wait_for(lambda: p not in emulator.open_tasks)
                     continue
                 replies[line[:3]] = ask(port, line)
             results[p] = replies
@@ -619,7 +611,7 @@ def test_kill_9_mid_stream_leaves_whole_records_and_every_acknowledged_part(
     for thread in threads:
         thread.start()
     try:
-        assert wait_until(lambda: len(acked) >= 40, timeout=60), len(acked)
+        assert wait_for(lambda: len(acked) >= 40, timeout=60), len(acked)
         first.proc.send_signal(signal.SIGKILL)  # parts are being finished right now
         assert first.proc.wait(timeout=15) == -signal.SIGKILL
     finally:

@@ -12,11 +12,11 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from netutil import closed_by_peer
+from netutil import closed_by_peer, wait_for
 
 from mmkuka.emulator import Emulator, cell_from_mapping
 from mmkuka.emulator import _server as server
@@ -35,15 +35,6 @@ def one(port: int, line: bytes, timeout: float = 5.0) -> bytes:
             assert chunk, f"closed after {got!r}"
             got += chunk
         return got
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
 
 
 def counts() -> tuple[int, int]:
@@ -75,13 +66,13 @@ def test_start_stop_leaves_no_threads_or_fds(tmp_path: Path) -> None:
         half.sendall(b"801,1,p")
         waiting = socket.create_connection((HOST, port), timeout=5)
         waiting.sendall(b"803,1\r\n")
-        assert wait_until(lambda e=emulator: len(e.exchanges) == 2)  # type: ignore[misc]
+        assert wait_for(lambda e=emulator: len(e.exchanges) == 2)  # type: ignore[misc]
         emulator.stop()
         assert not emulator.running
         for sock in (idle, half, waiting):
             assert closed_by_peer(sock)
             sock.close()
-    assert wait_until(lambda: counts() == before, timeout=3.0), (counts(), before)
+    assert wait_for(lambda: counts() == before, timeout=3.0), (counts(), before)
 
 
 def test_stop_is_idempotent_and_start_twice_is_refused() -> None:
@@ -174,7 +165,7 @@ def test_connections_over_the_limit_are_closed_at_once() -> None:
                 extra.sendall(b"800,1,1\r\n")
                 assert closed_by_peer(extra)
             held.pop().close()
-            assert wait_until(lambda: emulator.connections == 2)
+            assert wait_for(lambda: emulator.connections == 2)
             assert one(emulator.port, b"800,1,1\r\n") == b"800,8105\r\n"
         finally:
             for sock in held:

@@ -13,39 +13,21 @@ Exact reply bytes on 127.0.0.1; every wait bounded.
 
 from __future__ import annotations
 
-import os
 import signal
-import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from netutil import ask, mmkuka_server
 
 from mmkuka._errors import ConfigError
 from mmkuka.emulator import Emulator, cell_from_mapping, default_cell, load_cell
 
 HOST = "127.0.0.1"
-REPO = Path(__file__).resolve().parents[2]
 START = b"801,1,zcl,SN1,1,0,0,0,0,0,0,0,0"
 STRICT_CELL = (
     "strict = true\n[parts.1.features.1]\n[[parts.1.features.1.items]]\n"
     'name = "d"\ntol1 = 0.1\ntol2 = 0.2\ntol3 = 0.3\n'
 )
-
-
-def ask(port: int, line: bytes) -> bytes:
-    with socket.create_connection((HOST, port), timeout=5) as sock:
-        sock.sendall(line + b"\r\n")
-        data = b""
-        for _ in range(100):
-            if data.endswith(b"\r\n"):
-                break
-            chunk = sock.recv(4096)
-            if not chunk:
-                break
-            data += chunk
-        return data.strip()
 
 
 def finished_part(port: int, sn: bytes = b"SN1") -> None:
@@ -163,30 +145,18 @@ def test_emulator_strict_must_be_a_boolean_or_none() -> None:
 def test_cli_strict_flag_and_no_strict(tmp_path: Path) -> None:
     cell = tmp_path / "strict.toml"
     cell.write_text(STRICT_CELL)
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
     for flags, expected in (
         (["--strict"], b"803,8005"),
         (["--cell", str(cell)], b"803,8005"),
         (["--cell", str(cell), "--no-strict"], b"803,8102,1,0,0,0"),
         ([], b"803,8102,1,0,0,0"),
     ):
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "mmkuka", "emulator", "--port", "0", *flags],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=REPO,
-        )  # fmt: skip
-        try:
+        with mmkuka_server("emulator", "--port", "0", *flags) as (proc, port):
             assert proc.stdout is not None
-            first = proc.stdout.readline().decode()
-            assert "listening on 127.0.0.1:" in first, (flags, first)
-            port = int(first.rsplit(":", 1)[1])
             banner = proc.stdout.readline().decode()
             assert ("; strict mode" in banner) is (expected == b"803,8005"), (flags, banner)
             assert ask(port, START) == b"801,8100,0"
             assert ask(port, b"803,1") == expected, flags
             proc.send_signal(signal.SIGTERM)
             _, err = proc.communicate(timeout=15)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
         assert proc.returncode == 0, err

@@ -14,37 +14,19 @@ Now the first refusal is logged, then one summary per period
 from __future__ import annotations
 
 import logging
-import os
 import re
 import signal
 import socket
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
+from netutil import ask, mmkuka_server
 
 from mmkuka._ratelimit import RateLimitedLog
 from mmkuka.emulator import Emulator
 
 HOST = "127.0.0.1"
-REPO = Path(__file__).resolve().parents[2]
 SUMMARY = re.compile(r"(\d+) more connection\(s\) refused at the connection limit in the last")
-
-
-def ask(port: int, line: bytes, timeout: float = 5.0) -> bytes:
-    with socket.create_connection((HOST, port), timeout=timeout) as sock:
-        sock.sendall(line + b"\r\n")
-        data = b""
-        for _ in range(100):
-            if data.endswith(b"\r\n"):
-                break
-            chunk = sock.recv(4096)
-            if not chunk:
-                break
-            data += chunk
-        return data.strip()
 
 
 def held_connection(port: int) -> socket.socket:
@@ -161,37 +143,26 @@ def test_emulator_logs_a_refusal_flood_as_one_line_plus_a_summary(
 
 @pytest.mark.slow
 def test_emulator_serves_the_robot_and_stops_on_sigterm_with_stderr_unread() -> None:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mmkuka", "emulator", "--port", "0", "--max-connections", "2"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-        env=env, cwd=REPO,
-    )  # fmt: skip
     holders: list[socket.socket] = []
     try:
-        assert proc.stdout is not None and proc.stderr is not None
-        first = proc.stdout.readline().decode()
-        assert "listening on 127.0.0.1:" in first, first
-        port = int(first.rsplit(":", 1)[1])
-        proc.stdout.readline()  # the cell/profile banner
-        holders = [held_connection(port) for _ in range(2)]  # the limit is reached
-        # Enough refusals to fill a 64 KiB pipe many times over at one line each.
-        made = flood(port, count=2000, seconds=30)
-        for sock in holders:
-            sock.close()
-        # Nobody has read stderr: the emulator must still answer the robot.
-        assert ask(port, b"800,1,1") == b"800,8105", f"robot refused after {made} refusals"
-        assert made == 2000
-        start = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=15)  # reads stderr only now
-        stopped_in = time.monotonic() - start
+        with mmkuka_server("emulator", "--port", "0", "--max-connections", "2") as (proc, port):
+            assert proc.stdout is not None
+            proc.stdout.readline()  # the cell/profile banner; stderr is never read
+            holders = [held_connection(port) for _ in range(2)]  # the limit is reached
+            # Enough refusals to fill a 64 KiB pipe many times over at one line each.
+            made = flood(port, count=2000, seconds=30)
+            for sock in holders:
+                sock.close()
+            # Nobody has read stderr: the emulator must still answer the robot.
+            assert ask(port, b"800,1,1") == b"800,8105", f"robot refused after {made} refusals"
+            assert made == 2000
+            start = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=15)  # reads stderr only now
+            stopped_in = time.monotonic() - start
     finally:
         for sock in holders:
             sock.close()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
     assert proc.returncode == 0, err[-2000:]
     assert b"mmkuka emulator stopped" in out
     lines = err.decode().splitlines()

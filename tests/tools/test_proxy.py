@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from netutil import wait_for
 
 from mmkuka import Client, MM_Init_Socket
 from mmkuka._commands.proxy import listen_warning, serve
@@ -118,15 +119,6 @@ def line_server() -> Iterator[Server]:
     srv = Server(serve_lines)
     yield srv
     srv.close()
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 # -- bytes through the relay ------------------------------------------------------------

@@ -11,77 +11,49 @@ A real subprocess, 127.0.0.1 only, bounded waits.
 from __future__ import annotations
 
 import contextlib
-import os
 import re
 import signal
 import socket
-import subprocess
-import sys
 import threading
 from pathlib import Path
 from typing import Any
+
+from netutil import ask, mmkuka_server
 
 from mmkuka._proxy import Proxy
 from mmkuka._trace import read_trace
 from mmkuka.emulator import Emulator
 
 HOST = "127.0.0.1"
-REPO = Path(__file__).resolve().parents[2]
 CLOCK = r"\d\d:\d\d:\d\d\.\d{3}"
 
 
 def run_proxy(target: int, *extra: str, robot: object = None) -> tuple[list[str], list[str]]:
-    """Start the proxy, let ``robot(port)`` talk through it, stop it; (stdout, stderr) lines."""
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mmkuka", "proxy", "--listen", f"{HOST}:0",
-         "--to", f"{HOST}:{target}", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-        env=env, cwd=REPO,
-    )  # fmt: skip
-    try:
-        assert proc.stdout is not None
-        banner = proc.stdout.readline().decode()
-        port = int(banner.split(f"listening on {HOST}:")[1].split(",")[0])
+    """Start the proxy, let ``robot(port)`` talk through it, stop it.
+
+    Returns the stdout lines after the ``listening on`` banner, and the stderr lines.
+    """
+    with mmkuka_server("proxy", "--listen", f"{HOST}:0", "--to", f"{HOST}:{target}",
+                       *extra) as (proc, port):  # fmt: skip
         assert callable(robot)
         robot(port)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=15)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
     assert proc.returncode == 0, err
-    return [banner.rstrip("\n"), *out.decode().splitlines()], err.decode().splitlines()
-
-
-def ask(port: int, line: bytes) -> bytes:
-    """One KUKA-style exchange: connect, one line, one reply, close."""
-    with socket.create_connection((HOST, port), timeout=5) as sock:
-        sock.sendall(line + b"\r\n")
-        data = b""
-        for _ in range(100):
-            if data.endswith(b"\r\n"):
-                break
-            chunk = sock.recv(4096)
-            if not chunk:
-                break
-            data += chunk
-        return data
+    return out.decode().splitlines(), err.decode().splitlines()
 
 
 def two_exchanges(port: int) -> None:
-    assert ask(port, b"800,1,1") == b"800,8105\r\n"
-    assert ask(port, b"802,1,1") == b"802,8005\r\n"  # no task: an error status
+    assert ask(port, b"800,1,1") == b"800,8105"
+    assert ask(port, b"802,1,1") == b"802,8005"  # no task: an error status
 
 
 def test_one_line_per_record_and_nothing_else(tmp_path: Path) -> None:
     log = tmp_path / "p.jsonl"
     with Emulator(host=HOST) as emulator:
         out, err = run_proxy(emulator.port, "--log", str(log), robot=two_exchanges)
-    assert out[0].startswith("mmkuka proxy: listening on")
     assert out[-1] == "mmkuka proxy: stopped"
-    body = out[1:-1]
+    body = out[:-1]
     assert len(body) == 4, body
     assert re.fullmatch(CLOCK + r" #1 robot>server 800,1,1\\r\\n  MSR_SW_PROJ Robot_Id=1 Job=1",
                         body[0]), body  # fmt: skip
@@ -98,7 +70,7 @@ def test_one_line_per_record_and_nothing_else(tmp_path: Path) -> None:
 def test_events_option_prints_connection_events_too() -> None:
     with Emulator(host=HOST) as emulator:
         out, _ = run_proxy(emulator.port, "--events", robot=two_exchanges)
-    kinds = [line.split()[2] for line in out[1:-1] if " #1 " in line]
+    kinds = [line.split()[2] for line in out[:-1] if " #1 " in line]
     assert kinds[:3] == ["open", "robot>server", "server>robot"], kinds
     assert kinds[-1] == "close" and set(kinds[3:-1]) <= {"eof"}, kinds
 
@@ -123,7 +95,7 @@ def test_a_target_that_is_down_is_reported_once() -> None:
     assert re.fullmatch(CLOCK + r" #1 error 127\.0\.0\.1:\d+ \[ERROR: cannot connect to target .*",
                         failures[0]), failures  # fmt: skip
     assert err == []  # no WARNING log line besides the record
-    assert out[1:-1] == failures
+    assert out[:-1] == failures
 
 
 def test_a_stuck_record_callback_never_holds_up_the_bytes(tmp_path: Path) -> None:
@@ -141,7 +113,7 @@ def test_a_stuck_record_callback_never_holds_up_the_bytes(tmp_path: Path) -> Non
         proxy = Proxy(target=(HOST, emulator.port), log=log, on_record=stuck).start()
         try:
             for _ in range(5):
-                assert ask(proxy.port, b"800,1,1") == b"800,8105\r\n"
+                assert ask(proxy.port, b"800,1,1") == b"800,8105"
             assert sum(1 for r in read_trace(log) if r["dir"] == "reply") == 5
         finally:
             release.set()

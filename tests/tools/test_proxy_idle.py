@@ -24,19 +24,18 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from netutil import LineServer, closed_by_peer
+from netutil import REPO, LineServer, closed_by_peer, mmkuka_server, read_reply, wait_for
 
 from mmkuka import Client
 from mmkuka._proxy import DEFAULT_IDLE_TIMEOUT_S, Proxy
 from mmkuka.emulator import Emulator
 
 HOST = "127.0.0.1"
-REPO = Path(__file__).resolve().parents[2]
 
 
 def answer(line: bytes) -> bytes:
@@ -60,24 +59,7 @@ def connect(port: int) -> socket.socket:
 
 def exchange(sock: socket.socket, line: bytes = b"800,1,1") -> bytes:
     sock.sendall(line + b"\r\n")
-    data = b""
-    for _ in range(100):
-        if data.endswith(b"\r\n"):
-            break
-        chunk = sock.recv(4096)
-        if not chunk:
-            break
-        data += chunk
-    return data
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
+    return read_reply(sock)
 
 
 # -- the idle timeout --------------------------------------------------------------------
@@ -119,32 +101,21 @@ def test_a_connection_that_keeps_talking_is_not_idle(server: LineServer) -> None
         robot.close()
 
 
-def test_cli_idle_timeout_option(server: LineServer, tmp_path: Path) -> None:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+def test_cli_idle_timeout_option(server: LineServer) -> None:
     bad = subprocess.run(
         [sys.executable, "-m", "mmkuka", "proxy", "--to", f"{HOST}:{server.port}",
          "--idle-timeout", "0"],
-        capture_output=True, text=True, timeout=30, env=env, cwd=REPO,
+        capture_output=True, text=True, timeout=30, env={**os.environ, "PYTHONPATH": str(REPO)},
+        cwd=REPO,
     )  # fmt: skip
     assert bad.returncode == 2 and "--idle-timeout" in bad.stderr
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mmkuka", "proxy", "--listen", f"{HOST}:0",
-         "--to", f"{HOST}:{server.port}", "--idle-timeout", "0.5", "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=REPO,
-    )  # fmt: skip
-    try:
-        assert proc.stdout is not None
-        first = proc.stdout.readline().decode()
-        port = int(first.split(f"listening on {HOST}:")[1].split(",")[0])
+    with mmkuka_server("proxy", "--listen", f"{HOST}:0", "--to", f"{HOST}:{server.port}",
+                       "--idle-timeout", "0.5", "--quiet") as (proc, port):  # fmt: skip
         robot = connect(port)
         assert closed_by_peer(robot, timeout=10)
         robot.close()
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=15)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
     assert proc.returncode == 0
 
 
@@ -234,32 +205,21 @@ def test_the_robot_is_served_while_500_idle_connections_are_open(tmp_path: Path)
 
 @pytest.mark.slow
 def test_proxy_keeps_serving_and_stops_with_stderr_unread(server: LineServer) -> None:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
     held: list[socket.socket] = []
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mmkuka", "proxy", "--listen", f"{HOST}:0",
-         "--to", f"{HOST}:{server.port}", "--max-connections", "2", "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-        env=env, cwd=REPO,
-    )  # fmt: skip
     try:
-        assert proc.stdout is not None
-        first = proc.stdout.readline().decode()
-        port = int(first.split(f"listening on {HOST}:")[1].split(",")[0])
-        end = time.monotonic() + 30
-        while len(held) < 2000 and time.monotonic() < end:  # held open: all beyond 2 evict
-            held.append(socket.create_connection((HOST, port), timeout=3))
-        robot = connect(port)
-        robot.settimeout(5)
-        assert exchange(robot) == b"800,8105\r\n", f"not served after {len(held)} connections"
-        robot.close()
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=15)
+        with mmkuka_server("proxy", "--listen", f"{HOST}:0", "--to", f"{HOST}:{server.port}",
+                           "--max-connections", "2", "--quiet") as (proc, port):  # fmt: skip
+            end = time.monotonic() + 30
+            while len(held) < 2000 and time.monotonic() < end:  # held open: all beyond 2 evict
+                held.append(socket.create_connection((HOST, port), timeout=3))
+            robot = connect(port)
+            robot.settimeout(5)
+            assert exchange(robot) == b"800,8105\r\n", f"not served after {len(held)} connections"
+            robot.close()
+            proc.send_signal(signal.SIGTERM)
+            _, err = proc.communicate(timeout=15)  # stderr is read only now
     finally:
         for sock in held:
             sock.close()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
     assert proc.returncode == 0
     assert len(err.decode().splitlines()) <= 6, err.decode()[-2000:]
