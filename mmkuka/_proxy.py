@@ -442,9 +442,6 @@ class Proxy:
             self._writer = TraceWriter(self._log_arg)  # type: ignore[arg-type]
             self._owns_writer = True
             self.tracer.writer = self._writer
-        if self._on_record is not None:
-            self._display = _Display(self._on_record)
-            self.tracer.on_record = self._display.put
         host, port = self.listen
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         try:
@@ -464,6 +461,9 @@ class Proxy:
             )
         self._wake_r, self._wake_w = socket.socketpair()
         self.stopping.clear()
+        if self._on_record is not None:  # after the bind: a failed start leaves no thread
+            self._display = _Display(self._on_record)
+            self.tracer.on_record = self._display.put
         self._accept_thread = threading.Thread(
             target=self._accept_loop, name="mmkuka-proxy-accept", daemon=True
         )
