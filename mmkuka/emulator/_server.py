@@ -43,6 +43,7 @@ import attrs
 
 from mmkuka._errors import ProtocolError
 from mmkuka._net import is_loopback
+from mmkuka._ratelimit import RateLimitedLog
 from mmkuka._status import Status
 from mmkuka._trace import TraceWriter, WireTracer
 from mmkuka.emulator._calibration import CalibrationDriver, calibration_settings_from_toml
@@ -170,6 +171,9 @@ class Emulator:
             recorded requests are answered with the recorded reply bytes, the rest
             by the state machine (see :mod:`mmkuka.emulator._replay`); the report
             is :attr:`replay` ``.report()``, logged at :meth:`stop`.
+        strict: strict mode (see :mod:`mmkuka.emulator._state`): 803 with no feature
+            measured answers 8005, 805 during that part's measurement 8002. ``None``
+            (the default) takes the cell's ``strict`` (itself false by default).
 
     Use it as a context manager, or call :meth:`start` and :meth:`stop`::
 
@@ -200,6 +204,7 @@ class Emulator:
         max_history: int = 100_000,
         history_file: str | os.PathLike[str] | None = None,
         replay: ReplayBook | str | os.PathLike[str] | Sequence[str] | None = None,
+        strict: bool | None = None,
     ) -> None:
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port={port!r} must be an integer 0..65535")
@@ -217,7 +222,7 @@ class Emulator:
         self.cell = load_cell(cell)
         self.profile = load_profile(profile)
         self.codec = WireCodec(self.profile)
-        self.state = CellState(self.cell, self.profile, max_history=max_history)
+        self.state = CellState(self.cell, self.profile, max_history=max_history, strict=strict)
         self.history_file: HistoryFile | None = None
         if history_file is not None:
             self.history_file = HistoryFile(history_file, max_history)
@@ -252,6 +257,11 @@ class Emulator:
         self._connections = 0
         self._closing = False
         self._codes = {r: c.code for r, c in self.profile.commands.items()}
+        # A flood of refusals must not become a flood of lines (see mmkuka._ratelimit).
+        # (``log`` is the trace-file argument here; the module logger is named.)
+        logger = logging.getLogger("mmkuka.emulator.server")
+        self._refused = RateLimitedLog(logger, "connection(s) refused at the connection limit")
+        self._oversize = RateLimitedLog(logger, "connection(s) closed over the buffer limit")
 
     def __repr__(self) -> str:
         state = "running" if self.running else "stopped"
@@ -373,6 +383,8 @@ class Emulator:
                 log.error("emulator thread did not stop within %.1f s", timeout)
             if self.replay is not None:
                 self.replay.log_report()
+        self._refused.close()
+        self._oversize.close()
         if self._writer is not None:
             self._writer.close()
         self._close_history()
@@ -464,6 +476,11 @@ class Emulator:
     def main_view(self) -> PartRecord | None:
         """The finished part last selected by 805, or None."""
         return self.state.main_view
+
+    @property
+    def strict(self) -> bool:
+        """Whether strict mode is on (from ``strict=`` or the cell)."""
+        return self.state.strict
 
     @property
     def connections(self) -> int:
@@ -571,7 +588,7 @@ class Emulator:
             if self._closing:
                 return
             if self._connections >= self.max_connections:
-                log.warning(
+                self._refused.event(
                     "connection %d from %s refused: %d connections open (the limit)",
                     conn_id,
                     peer,
@@ -659,7 +676,7 @@ class Emulator:
                         return "closed by the emulator"
                     deadline = loop.time() + self.idle_timeout
             except ProtocolError as exc:
-                log.warning("connection %d from %s closed: %s", conn.id, conn.peer, exc)
+                self._oversize.event("connection %d from %s closed: %s", conn.id, conn.peer, exc)
                 if mirror:
                     self._trace("feed", conn.id, conn.peer, "request", bytes(mirror))
                 self._trace("event", conn.id, conn.peer, "error", error=str(exc))
