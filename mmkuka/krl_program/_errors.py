@@ -17,7 +17,7 @@ Every class derives from :class:`mmkuka.MmkukaError` and from the matching built
 
 from __future__ import annotations
 
-from mmkuka._errors import MmkukaError
+from mmkuka import MmkukaError
 
 __all__ = [
     "KrlArgumentError",
