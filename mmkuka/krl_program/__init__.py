@@ -1,4 +1,4 @@
-"""Run an integrator's KRL program (``.src`` and its ``.dat``) against the emulator or a real server.
+"""Run an integrator's KRL program (``.src`` + ``.dat``) against the emulator or a real server.
 
 ``mmkuka run PROGRAM.src`` on the command line; from Python::
 

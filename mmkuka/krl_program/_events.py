@@ -9,7 +9,7 @@ run's :class:`~mmkuka.krl_program.RunResult`.
 
 from __future__ import annotations
 
-from typing import Any, Union
+from typing import Any
 
 import attrs
 
@@ -157,6 +157,4 @@ class PendingAction:
     text: str
 
 
-Event = Union[
-    LineEvent, RoutineEvent, SessionEvent, MotionEvent, CalibrationEvent, MessageEvent
-]  # fmt: skip
+Event = LineEvent | RoutineEvent | SessionEvent | MotionEvent | CalibrationEvent | MessageEvent

@@ -89,7 +89,7 @@ from mmkuka.krl_program._types import (
     new_value,
 )
 
-__all__ = ["MAX_CALL_DEPTH", "Interpreter", "Signals", "SessionOpener"]
+__all__ = ["MAX_CALL_DEPTH", "Interpreter", "SessionOpener", "Signals"]
 
 log = logging.getLogger("mmkuka.krl_program")
 
@@ -267,10 +267,16 @@ def _binary(op: str, a: Any, b: Any) -> Any:
             return _int_div(a, b)  # INT / INT is an INT in KRL
         result = {"+": a + b, "-": a - b, "*": a * b}[op] if op != "/" else a / b
         if not math.isfinite(result):
-            raise Fault(KrlOverflowError, f"REAL overflow in {format_value(a)} {op} {format_value(b)}")
+            raise Fault(
+                KrlOverflowError, f"REAL overflow in {format_value(a)} {op} {format_value(b)}"
+            )
         return float(result)
     if op in ("DIV", "MOD"):
-        if not (isinstance(a, int) and isinstance(b, int)) or isinstance(a, bool) or isinstance(b, bool):
+        if (
+            not (isinstance(a, int) and isinstance(b, int))
+            or isinstance(a, bool)
+            or isinstance(b, bool)
+        ):
             raise Fault(KrlTypeError, f"{op} needs INT operands, not {kind_of(a)} and {kind_of(b)}")
         if b == 0:
             raise Fault(KrlZeroDivisionError, f"division by zero ({a} {op} 0)")
@@ -296,7 +302,11 @@ def _binary(op: str, a: Any, b: Any) -> Any:
             )
         return {"AND": a and b, "OR": a or b, "EXOR": a != b}[op]
     # B_AND, B_OR, B_EXOR: on the 32-bit patterns
-    if not (isinstance(a, int) and isinstance(b, int)) or isinstance(a, bool) or isinstance(b, bool):
+    if (
+        not (isinstance(a, int) and isinstance(b, int))
+        or isinstance(a, bool)
+        or isinstance(b, bool)
+    ):
         raise Fault(KrlTypeError, f"{op} needs INT operands, not {kind_of(a)} and {kind_of(b)}")
     bits = {"B_AND": a & b, "B_OR": a | b, "B_EXOR": a ^ b}[op]
     return check_int(bits)
@@ -394,8 +404,7 @@ class Interpreter:
                 for item in decl.items:
                     self._declare(decl, item, frame, where=item)
             for init in module.assigns:
-                self._guard(init, lambda init=init: self._place(init.target, frame).set(
-                    self._eval(init.value, frame)))  # fmt: skip
+                self._set(init.target, init.value, frame, init)
         finally:
             self._file = self.program.path
 
@@ -404,10 +413,15 @@ class Interpreter:
         frame = _Frame(None, self.module)
         self._file, self._setting = "--set", True
         try:
-            self._guard(setting, lambda: self._place(setting.target, frame).set(
-                self._eval(setting.value, frame)))  # fmt: skip
+            self._set(setting.target, setting.value, frame, setting)
         finally:
             self._file, self._setting = self.program.path, False
+
+    def _set(self, target: ast.Expr, value: ast.Expr, frame: _Frame, node: Any) -> None:
+        try:
+            self._place(target, frame).set(self._eval(value, frame))
+        except Fault as fault:
+            raise self._fault(node, fault) from None
 
     def run(self) -> tuple[str, int, KrlRuntimeError | None, str]:
         """Run the main routine; returns ``(outcome, line, error, reason)``.
@@ -446,7 +460,9 @@ class Interpreter:
             self.observer(event)
 
     def _fault(self, node: Any, fault: Fault) -> KrlRuntimeError:
-        return fault.cls(self._file, int(getattr(node, "line", 0)), int(getattr(node, "col", 0)), fault.message)
+        return fault.cls(
+            self._file, int(getattr(node, "line", 0)), int(getattr(node, "col", 0)), fault.message
+        )
 
     def _guard(self, node: Any, action: Callable[[], Any]) -> Any:
         try:
@@ -521,7 +537,9 @@ class Interpreter:
         self, routine: ast.Routine, args: tuple[ast.Expr, ...], caller: _Frame | None, node: Any
     ) -> Any:
         if self.depth >= MAX_CALL_DEPTH:
-            raise Fault(KrlOverflowError, f"calls nested deeper than {MAX_CALL_DEPTH} ({routine.name})")
+            raise Fault(
+                KrlOverflowError, f"calls nested deeper than {MAX_CALL_DEPTH} ({routine.name})"
+            )
         frame = _Frame(routine, {})
         types: dict[str, tuple[ast.Decl, ast.DeclItem]] = {}
         for decl in routine.decls:
@@ -549,14 +567,18 @@ class Interpreter:
             return None
         if value is None:
             raise Fault(KrlRuntimeError, f"DEFFCT {routine.name} reached ENDFCT without RETURN")
-        return assign(KrlType(routine.return_type or ""), None, value, f"the value of {routine.name}")
+        return assign(
+            KrlType(routine.return_type or ""), None, value, f"the value of {routine.name}"
+        )
 
     def _bind(self, param: ast.Param, type_: KrlType, arg: ast.Expr, caller: _Frame) -> Any:
         if param.direction == "IN":
             value = self._eval(arg, caller)
             if type_.is_array:
                 if not isinstance(value, KrlArray) or value.type_name != type_.name:
-                    raise Fault(KrlTypeError, f"parameter {param.name} is {type_}; {kind_of(value)} given")
+                    raise Fault(
+                        KrlTypeError, f"parameter {param.name} is {type_}; {kind_of(value)} given"
+                    )
                 copy = KrlArray(value.type_name, value.dims)
                 copy.data[:] = [v.copy() if isinstance(v, KrlStruct) else v for v in value.data]
                 return Variable(param.name, KrlType(type_.name, value.dims), copy)
@@ -614,7 +636,9 @@ class Interpreter:
         self._step(stmt.line, frame)
         counter = self._place(stmt.var, frame)
         if counter.type != KrlType("INT"):
-            raise Fault(KrlTypeError, f"the FOR counter {stmt.var.name} must be an INT, not {counter.type}")
+            raise Fault(
+                KrlTypeError, f"the FOR counter {stmt.var.name} must be an INT, not {counter.type}"
+            )
         counter.set(self._eval(stmt.start, frame))
         stop = coerce("INT", self._eval(stmt.stop, frame), "the FOR end value")
         step = stmt.step.value if isinstance(stmt.step, ast.IntLit) else 1
@@ -652,7 +676,10 @@ class Interpreter:
             for value_node in values:
                 value = self._eval(value_node, frame)
                 if type(value) is not type(selector):
-                    raise Fault(KrlTypeError, f"CASE {format_value(value)} does not match a {kind_of(selector)} SWITCH")
+                    raise Fault(
+                        KrlTypeError,
+                        f"CASE {format_value(value)} does not match a {kind_of(selector)} SWITCH",
+                    )
                 if value == selector:
                     self._block(body, frame)
                     return
@@ -670,7 +697,10 @@ class Interpreter:
         self._step(stmt.line, frame)
         seconds = self._eval(stmt.seconds, frame)
         if not _number(seconds) or seconds < 0 or not math.isfinite(seconds):
-            raise Fault(KrlTypeError, f"WAIT SEC needs a number of seconds >= 0, not {format_value(seconds)}")
+            raise Fault(
+                KrlTypeError,
+                f"WAIT SEC needs a number of seconds >= 0, not {format_value(seconds)}",
+            )
         self._wait(float(seconds))
 
     def _wait_for(self, stmt: ast.WaitFor, frame: _Frame) -> None:
@@ -737,19 +767,28 @@ class Interpreter:
         place = self._place(arg, frame)
         if param.kind == "INT_ARRAY":
             array = place.value
-            if not (isinstance(array, KrlArray) and array.type_name == "INT" and len(array.dims) == 1
-                    and array.dims[0] >= 3):  # fmt: skip
-                raise Fault(KrlTypeError, f"{routine}: {param.name}[] must be an INT array of 3 or more")
+            if (
+                not (
+                    isinstance(array, KrlArray) and array.type_name == "INT" and array.dims[0] >= 3
+                )
+                or len(array.dims) != 1
+            ):
+                raise Fault(
+                    KrlTypeError, f"{routine}: {param.name}[] must be an INT array of 3 or more"
+                )
         elif place.type != KrlType("INT"):
             raise Fault(
-                KrlTypeError, f"{routine}: OUT {param.name} must be an INT variable; {place.name} is {place.type}"
+                KrlTypeError,
+                f"{routine}: OUT {param.name} must be an INT variable; "
+                f"{place.name} is {place.type}",
             )
         return place
 
     def _session(self, routine: str) -> KrlSession:
         if self.session is None:
             raise Fault(
-                KrlRuntimeError, f"{routine} before MM_Init_Socket: the routines need its configuration"
+                KrlRuntimeError,
+                f"{routine} before MM_Init_Socket: the routines need its configuration",
             )
         return self.session
 
@@ -789,6 +828,7 @@ class Interpreter:
             value = outputs[param.name]
             if param.kind == "INT_ARRAY":
                 array = place.value
+                assert isinstance(array, KrlArray)  # checked by _out_place
                 for i, count in enumerate(value):
                     array.data[i] = int(count)
             else:
@@ -821,7 +861,11 @@ class Interpreter:
         self.session = session
         session.sleep = self._calibration_wait
         config = session.client.config
-        self._emit(SessionEvent(stmt.line, str(config.source), config.ip, config.port, origin, session.time_out))
+        self._emit(
+            SessionEvent(
+                stmt.line, str(config.source), config.ip, config.port, origin, session.time_out
+            )
+        )
         call = RoutineCall(
             "MM_Init_Socket", stmt.line, tuple(ins), (), None, None, None, None,
             time.monotonic() - started,
@@ -835,7 +879,10 @@ class Interpreter:
         self._emit(CalibrationEvent(line, step))
 
     def _message(self, spec: RoutineSpec, stmt: ast.CallStmt, frame: _Frame) -> None:
-        values = [self._in_value(spec.name, p, a, frame) for p, a in zip(spec.params, stmt.args, strict=False)]
+        values = [
+            self._in_value(spec.name, p, a, frame)
+            for p, a in zip(spec.params, stmt.args, strict=False)
+        ]
         message = Message(
             stmt.line, spec.name, values[0], values[1] if len(values) > 1 else "",
             values[2] if len(values) > 2 else None,
@@ -862,9 +909,12 @@ class Interpreter:
                 if member not in allowed:
                     raise Fault(KrlTypeError, f"{kind} target: no component {member} in a "
                                 f"{'Cartesian' if cartesian else 'joint'} position")  # fmt: skip
-            return cartesian, {m: coerce(allowed[m], v, f"{kind} target .{m}") for m, v in value.items}
+            return cartesian, {
+                m: coerce(allowed[m], v, f"{kind} target .{m}") for m, v in value.items
+            }
         raise Fault(
-            KrlTypeError, f"{kind} needs a position (POS, E6POS, FRAME, AXIS, E6AXIS), not {kind_of(value)}"
+            KrlTypeError,
+            f"{kind} needs a position (POS, E6POS, FRAME, AXIS, E6AXIS), not {kind_of(value)}",
         )
 
     def _motion(self, stmt: ast.Motion, frame: _Frame) -> None:
@@ -873,7 +923,10 @@ class Interpreter:
         linear = stmt.kind.startswith("LIN")
         relative = stmt.kind.endswith("_REL")
         if linear and not cartesian:
-            raise Fault(KrlTypeError, f"{stmt.kind} needs a Cartesian target (POS, E6POS, FRAME), not joints")
+            raise Fault(
+                KrlTypeError,
+                f"{stmt.kind} needs a Cartesian target (POS, E6POS, FRAME), not joints",
+            )
         self._ask("motion", stmt.line)
         robot = self.robot
         target: Pose | Joints
@@ -905,7 +958,9 @@ class Interpreter:
         self.motions.append(motion)
         self._emit(MotionEvent(motion))
         if not reached:
-            raise Fault(KrlRuntimeError, f"{stmt.kind} to {target}: the robot did not reach the target")
+            raise Fault(
+                KrlRuntimeError, f"{stmt.kind} to {target}: the robot did not reach the target"
+            )
 
     # -- places and expressions --------------------------------------------------------
 
@@ -953,7 +1008,9 @@ class Interpreter:
             for index_node in node.indices:
                 index = self._eval(index_node, frame)
                 if isinstance(index, bool) or not isinstance(index, int):
-                    raise Fault(KrlTypeError, f"{base.name}[] takes INT indices, not {kind_of(index)}")
+                    raise Fault(
+                        KrlTypeError, f"{base.name}[] takes INT indices, not {kind_of(index)}"
+                    )
                 indices.append(index)
             name = f"{base.name}[{','.join(str(i) for i in indices)}]"
             try:
@@ -971,7 +1028,9 @@ class Interpreter:
             return _Component(struct, node.name, f"{base.name}.{node.name}")
         if isinstance(node, ast.WholeArray):
             return self._place(node.base, frame)
-        raise Fault(KrlTypeError, "only a variable, an array element or a component can take a value")
+        raise Fault(
+            KrlTypeError, "only a variable, an array element or a component can take a value"
+        )
 
     def _eval(self, node: ast.Expr, frame: _Frame) -> Any:
         return self._evaluators[type(node)](node, frame)
@@ -1010,7 +1069,9 @@ class Interpreter:
         return builtin.impl(*(self._eval(arg, frame) for arg in node.args))
 
     def _eval_aggregate(self, node: ast.Aggregate, frame: _Frame) -> AggregateValue:
-        return AggregateValue(node.type_name, tuple((m, self._eval(v, frame)) for m, v in node.items))
+        return AggregateValue(
+            node.type_name, tuple((m, self._eval(v, frame)) for m, v in node.items)
+        )
 
     def _eval_unary(self, node: ast.Unary, frame: _Frame) -> Any:
         return _unary(node.op, self._eval(node.operand, frame))
@@ -1018,4 +1079,3 @@ class Interpreter:
     def _eval_binary(self, node: ast.Binary, frame: _Frame) -> Any:
         # KRL evaluates both operands of AND/OR (no short circuit).
         return _binary(node.op, self._eval(node.left, frame), self._eval(node.right, frame))
-

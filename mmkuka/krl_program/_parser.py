@@ -655,8 +655,12 @@ def _parser() -> tuple[lark.Lark, _Builder]:
         # "ENDWHILE" inside a FOR would come out as a NAME; make it the keyword again
         # so that the error says "unexpected 'ENDWHILE'".
         keyword = keywords.get(token.value.upper())
-        return Token(keyword, token.value, token.start_pos, token.line, token.column,
-                     token.end_line, token.end_column, token.end_pos) if keyword else token  # fmt: skip
+        if keyword is None:
+            return token
+        return Token(
+            keyword, token.value, token.start_pos, token.line, token.column,
+            token.end_line, token.end_column, token.end_pos,
+        )  # fmt: skip
 
     parser = lark.Lark(
         grammar.read_text(encoding="utf-8"),

@@ -77,7 +77,7 @@ class Program:
 def parse(
     path: str | os.PathLike[str],
     *,
-    dat: str | os.PathLike[str] | None | bool = True,
+    dat: str | os.PathLike[str] | bool | None = True,
     max_bytes: int = MAX_SOURCE_BYTES,
 ) -> Program:
     """Read, parse and check a KRL program; nothing is run or sent.
@@ -198,7 +198,8 @@ class _Checker:
         if main.params:
             raise self.refuse(
                 main.params[0],
-                f"{main.name} takes parameters; the program's main DEF is started without arguments",
+                f"{main.name} takes parameters; the program's main DEF is started "
+                "without arguments",
             )
         for routine in self.source.routines:
             self._check_routine(routine, module_names)
@@ -278,8 +279,8 @@ class _Checker:
             if declared is None:
                 raise self.error(
                     param,
-                    f"parameter {param.name} has no declaration; declare its type "
-                    f"in {routine.name}, e.g. DECL INT {param.name}{'[]' if param.is_array else ''}",
+                    f"parameter {param.name} has no declaration; declare its type in "
+                    f"{routine.name}, e.g. DECL INT {param.name}{'[]' if param.is_array else ''}",
                 )
             if declared[0].startswith("?"):
                 raise self.refuse(param, f"a parameter of type {declared[0][1:]} ({param.name})")
@@ -324,11 +325,9 @@ class _Checker:
             self._target(stmt.var, scope)
             self._value(stmt.start, scope)
             self._value(stmt.stop, scope)
-            if stmt.step is not None:
-                if not isinstance(stmt.step, ast.IntLit) or stmt.step.value == 0:
-                    raise self.error(
-                        stmt.step, "FOR ... STEP needs a constant integer other than 0"
-                    )
+            step = stmt.step
+            if step is not None and (not isinstance(step, ast.IntLit) or step.value == 0):
+                raise self.error(step, "FOR ... STEP needs a constant integer other than 0")
             self._block(stmt.body, scope, loops + 1, labels)
         elif isinstance(stmt, ast.Switch):
             self._value(stmt.selector, scope)
@@ -386,7 +385,8 @@ class _Checker:
             if len(stmt.args) != len(routine.params):
                 raise self.error(
                     stmt,
-                    f"{routine.name} takes {len(routine.params)} argument(s), {len(stmt.args)} given",
+                    f"{routine.name} takes {len(routine.params)} argument(s), "
+                    f"{len(stmt.args)} given",
                 )
             for arg, param in zip(stmt.args, routine.params, strict=True):
                 self._argument(arg, param.direction == "OUT", param.is_array, param.name, scope)
@@ -575,7 +575,8 @@ class _Checker:
             if len(node.args) != len(routine.params):
                 raise self.error(
                     node,
-                    f"{routine.name} takes {len(routine.params)} argument(s), {len(node.args)} given",
+                    f"{routine.name} takes {len(routine.params)} argument(s), "
+                    f"{len(node.args)} given",
                 )
             for arg, param in zip(node.args, routine.params, strict=True):
                 self._argument(arg, param.direction == "OUT", param.is_array, param.name, scope)
@@ -596,7 +597,8 @@ class _Checker:
         if key in MECH_MIND or key in MESSAGES:
             raise self.error(
                 node,
-                f"{node.name} is called as a statement: its results come back in its OUT parameters",
+                f"{node.name} is called as a statement: its results come back in its "
+                "OUT parameters",
             )
         if key in self.externals:
             raise self.refuse(

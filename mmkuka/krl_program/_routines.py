@@ -97,7 +97,7 @@ MECH_MIND: dict[str, RoutineSpec] = {
                 _out("MSR_Continuous_Mode"),
                 _out("MSR_Status"),
             ),
-        ),  # fmt: skip
+        ),
         RoutineSpec("MSR_Measure_Feature", (_in("RobotID"), _in("Index_Num"), _out("MSR_Status"))),
         RoutineSpec(
             "MSR_End_Measure",
@@ -119,7 +119,7 @@ MECH_MIND: dict[str, RoutineSpec] = {
                 _out("TOP_Status"),
             ),
             optional=1,
-        ),  # fmt: skip
+        ),
     )
 }
 """The Mech-Mind routines by upper-case name (signatures as in the vendor's page)."""

@@ -273,7 +273,7 @@ def check_int(value: int) -> int:
 def _round_half_away(value: float) -> int:
     if not math.isfinite(value):
         raise Fault(KrlOverflowError, f"{value} does not fit an INT")
-    return check_int(int(math.floor(abs(value) + 0.5)) * (1 if value >= 0 else -1))
+    return check_int(math.floor(abs(value) + 0.5) * (1 if value >= 0 else -1))
 
 
 def coerce(name: str, value: Any, what: str) -> Any:
