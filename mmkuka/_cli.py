@@ -12,7 +12,7 @@ __all__ = ["main"]
 
 # Each module has register(subparsers) that adds its parser with set_defaults(func=run),
 # where run(args) -> int is the exit status.
-COMMAND_MODULES: tuple[str, ...] = ("demo", "emulator", "calibrate", "send", "proxy", "profile", "run")
+COMMAND_MODULES = ("demo", "emulator", "calibrate", "send", "proxy", "profile", "run")
 
 
 def _version() -> str:

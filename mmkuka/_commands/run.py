@@ -129,9 +129,8 @@ class _Printer:
                 print(f"{event.line:5d}  {where}{event.text}", flush=True)
         elif isinstance(event, SessionEvent):
             print(f"{_INDENT}loaded {event.xml}; Time_Out {event.time_out:g} s")
-            print(
-                f"{_INDENT}connecting to {event.host}:{event.port} ({event.origin}) for each routine"
-            )
+            where = f"{event.host}:{event.port} ({event.origin})"
+            print(f"{_INDENT}connecting to {where} for each routine")
         elif isinstance(event, RoutineEvent):
             call = event.call
             if call.status is None:
@@ -198,9 +197,8 @@ def _ctrl_c(stop: threading.Event) -> Iterator[None]:
 
 def _summary(result: RunResult) -> None:
     print()
-    print(
-        f"--- {result.reason} (exit {result.exit_code}): {result.steps} step(s) in {result.seconds:.2f} s"
-    )
+    took = f"{result.steps} step(s) in {result.seconds:.2f} s"
+    print(f"--- {result.reason} (exit {result.exit_code}): {took}")
     routines = list(result.calls)
     if routines:
         print(f"routines: {len(routines)} call(s)")
