@@ -139,10 +139,11 @@ class _Printer:
                 print(f"{_INDENT}-> {_show(call.request)}")
                 print(f"{_INDENT}<- {_show(call.reply)}")
             outs = ", ".join(
-                f"{n} = {list(v) if isinstance(v, tuple) else v}" for n, v in call.outputs
+                f"{n}[1..3] = {list(v)}" if isinstance(v, tuple) else f"{n} = {v}"
+                for n, v in call.outputs
             )
             print(f"{_INDENT}{outs} ({describe(call.status)})  [{call.seconds * 1000:.1f} ms]")
-            if call.error is not None:
+            if call.error is not None and call.status == -99:  # a server code says it all
                 print(f"{_INDENT}reason: {call.error}")
         elif isinstance(event, MotionEvent):
             motion = event.motion

@@ -574,6 +574,12 @@ class Interpreter:
     def _bind(self, param: ast.Param, type_: KrlType, arg: ast.Expr, caller: _Frame) -> Any:
         if param.direction == "IN":
             value = self._eval(arg, caller)
+            if type_.is_array and isinstance(value, str) and type_.name == "CHAR":
+                # A string constant for a CHAR array parameter: an array just as long.
+                size = type_.dims[0] if type_.dims else max(len(value), 1)
+                text = KrlArray("CHAR", (size,))
+                text.set_text(value)
+                return Variable(param.name, KrlType("CHAR", (size,)), text)
             if type_.is_array:
                 if not isinstance(value, KrlArray) or value.type_name != type_.name:
                     raise Fault(

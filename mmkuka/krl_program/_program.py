@@ -430,7 +430,9 @@ class _Checker:
         *,
         string: bool = False,
     ) -> None:
-        if array and not isinstance(arg, ast.WholeArray):
+        # An IN CHAR array parameter takes a string constant too: Measure_Part(4,"door",...).
+        string_in = not out and isinstance(arg, ast.StrLit)
+        if array and not isinstance(arg, ast.WholeArray) and not string_in:
             raise self.error(
                 arg, f"{name} is an array parameter: pass a whole array, e.g. Failed_Count[]"
             )
