@@ -51,7 +51,7 @@ class KrlError(MmkukaError):
         self.line = line
         self.column = column
         self.reason = reason
-        where = f"{path}:{line}:{column}" if line else path
+        where = path if not line else f"{path}:{line}" if not column else f"{path}:{line}:{column}"
         super().__init__(f"{where}: {reason}")
 
     def __str__(self) -> str:

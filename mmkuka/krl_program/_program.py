@@ -410,6 +410,12 @@ class _Checker:
             raise self.error(
                 stmt, f"{FUNCTIONS[key].name} is a function: use its value (x = {stmt.name}(...))"
             )
+        if key == "BAS":
+            raise self.refuse(
+                stmt,
+                "BAS (KUKA's motion-parameter package of the inline forms and the INI fold); "
+                "write plain PTP/LIN lines",
+            )
         if key in self.externals:
             raise self.refuse(
                 stmt, f"{stmt.name}: an external routine (EXT); its code is not in this file"

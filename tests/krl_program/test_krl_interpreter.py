@@ -287,7 +287,9 @@ def test_scopes_and_call_errors(tmp_path: Path) -> None:
     assert first_line(result.error, tmp_path) == (  # type: ignore[arg-type]
         "prog.src:3:3: DEFFCT F reached ENDFCT without RETURN"
     )
-    mismatch = "DEF Main( )\n  DECL REAL r\n  Set(r)\nEND\nDEF Set(v:OUT)\n  DECL INT v\n  v = 1\nEND\n"
+    mismatch = (
+        "DEF Main( )\n  DECL REAL r\n  Set(r)\nEND\nDEF Set(v:OUT)\n  DECL INT v\n  v = 1\nEND\n"
+    )
     result = run_text(tmp_path, mismatch)
     assert first_line(result.error, tmp_path) == (  # type: ignore[arg-type]
         "prog.src:3:3: OUT parameter v is INT; r is REAL (an OUT argument must have the "
@@ -315,7 +317,9 @@ def test_halt_max_steps_stop_and_step_prompt(tmp_path: Path) -> None:
             if len(lines) == 3:
                 stop.set()  # as Ctrl-C does: the run ends before the next statement
 
-    result = run_text(tmp_path, body("LOOP\n  n = 1\nENDLOOP", "DECL INT n"), stop=stop, observer=observe)
+    result = run_text(
+        tmp_path, body("LOOP\n  n = 1\nENDLOOP", "DECL INT n"), stop=stop, observer=observe
+    )
     assert (result.outcome, result.exit_code, lines) == (Outcome.STOPPED, 130, [3, 4, 3])
     asked: list[PendingAction] = []
 
@@ -370,7 +374,9 @@ def test_wait_for_an_input_another_thread_sets(tmp_path: Path) -> None:
     timer = threading.Timer(0.05, lambda: signals.inputs.__setitem__(2, True))
     timer.start()
     try:
-        result = run_text(tmp_path, body("WAIT FOR $IN[2]\n$OUT[1] = TRUE"), signals=signals, wait_timeout=10)
+        result = run_text(
+            tmp_path, body("WAIT FOR $IN[2]\n$OUT[1] = TRUE"), signals=signals, wait_timeout=10
+        )
     finally:
         timer.cancel()
     assert result.ok and result.outputs == (1,)
@@ -463,7 +469,9 @@ def test_out_parameters_are_written_back(tmp_path: Path, emulator: Emulator) -> 
     assert v["Results"] == (8100, 8101, 8101, 8101)
     assert v["Failed_Count"] == (2, 1, 0, None, None)  # filled 1-based, the rest untouched
     assert (v["View"], v["View2"]) == (8104, 8004)
-    assert [c.request for c in result.calls[1:]] == [e.request + b"\r\n" for e in emulator.exchanges]
+    assert [c.request for c in result.calls[1:]] == [
+        e.request + b"\r\n" for e in emulator.exchanges
+    ]
     end = result.calls[6]
     assert (end.routine, end.line, end.status, end.reply) == (
         "MSR_End_Measure", 11, 8102, b"803,8102,0,2,1,0",
@@ -520,7 +528,9 @@ def test_flags_of_mm_init_socket_are_the_session_s(tmp_path: Path, emulator: Emu
     assert result.flags == (21,)
 
 
-def test_routine_errors_stop_the_run_before_anything_is_sent(tmp_path: Path, emulator: Emulator) -> None:
+def test_routine_errors_stop_the_run_before_anything_is_sent(
+    tmp_path: Path, emulator: Emulator
+) -> None:
     result = run_text(tmp_path, body("MSR_SW_PROJ(1,1,s)", "DECL INT s"))
     assert first_line(result.error, tmp_path) == (  # type: ignore[arg-type]
         "prog.src:3:3: MSR_SW_PROJ before MM_Init_Socket: the routines need its configuration"
@@ -534,7 +544,10 @@ def test_routine_errors_stop_the_run_before_anything_is_sent(tmp_path: Path, emu
     )
     assert emulator.exchanges == []
     result = run_text(
-        tmp_path, body('MM_Init_Socket("XML_Kuka_MSR",21,30,5)'), host=emulator.host, port=emulator.port
+        tmp_path,
+        body('MM_Init_Socket("XML_Kuka_MSR",21,30,5)'),
+        host=emulator.host,
+        port=emulator.port,
     )
     assert first_line(result.error, tmp_path).startswith(  # type: ignore[arg-type]
         "prog.src:3:3: MM_Init_Socket: "
@@ -549,7 +562,9 @@ def test_mm_calib_drives_the_robot_interface(tmp_path: Path) -> None:
     )
     slept: list[float] = []
     with Emulator() as server:  # the built-in cell has the calibration points
-        result = run_text(tmp_path, src, host=server.host, port=server.port, robot=robot, sleep=slept.append)
+        result = run_text(
+            tmp_path, src, host=server.host, port=server.port, robot=robot, sleep=slept.append
+        )
     assert result.ok, result.reason
     assert result.variables["TOP_Status"] == 7101
     calib = [m for m in result.motions if m.source == "MM_Calib"]
