@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from krl_testing import TEACHING_CELL, body, first_line, run_text, write
+from krl_testing import TEACHING_CELL, body, first_line, run_text
 
 from mmkuka import Joints, Pose, SimulatedRobot, Workspace
 from mmkuka.emulator import Emulator
@@ -25,7 +25,6 @@ from mmkuka.krl_program import (
     Outcome,
     PendingAction,
     Signals,
-    run,
 )
 
 
@@ -138,7 +137,8 @@ def test_strings_in_char_arrays(tmp_path: Path) -> None:
          "prog.src:3:3: the IF condition must be BOOL, not INT"),
         ("i = 1\nPTP i", "DECL INT i", KrlTypeError,
          "prog.src:4:3: PTP needs a position (POS, E6POS, FRAME, AXIS, E6AXIS), not INT"),
-        ("r = SQRT(-1)", "DECL REAL r", KrlTypeError, "prog.src:3:3: SQRT of a negative number (-1)"),
+        ("r = SQRT(-1)", "DECL REAL r", KrlTypeError,
+         "prog.src:3:3: SQRT of a negative number (-1)"),
     ],
 )  # fmt: skip
 def test_runtime_errors_stop_at_the_line_and_name_it(

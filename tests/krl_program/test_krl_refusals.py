@@ -29,7 +29,8 @@ CASES: list[tuple[str, str, type, str]] = [
      f"prog.src:3:3: {UNSUPPORTED}spline motions (SPLINE blocks); use PTP or LIN"),
     ("slin", body("SLIN {X 1}"), KrlUnsupportedError,
      f"prog.src:3:3: {UNSUPPORTED}spline motions (SLIN); use LIN"),
-    ("interrupt", "DEF prog()\n  GLOBAL INTERRUPT DECL 3 WHEN $STOPMESS==TRUE DO IR_STOPM ( )\nEND\n",
+    ("interrupt",
+     "DEF prog()\n  GLOBAL INTERRUPT DECL 3 WHEN $STOPMESS==TRUE DO IR_STOPM ( )\nEND\n",
      KrlUnsupportedError, f"prog.src:2:10: {UNSUPPORTED}INTERRUPT (interrupts are not simulated)"),
     ("trigger", body("TRIGGER WHEN DISTANCE=0 DELAY=0 DO $OUT[1]=TRUE"), KrlUnsupportedError,
      f"prog.src:3:3: {UNSUPPORTED}TRIGGER (path-related switching actions)"),
@@ -48,7 +49,8 @@ CASES: list[tuple[str, str, type, str]] = [
      f"prog.src:3:3: {UNSUPPORTED}BAS (KUKA's motion-parameter package of the inline forms "
      "and the INI fold); write plain PTP/LIN lines"),
     ("external", "DEF prog()\n  EXT Gripper (INT :IN)\n  Gripper(1)\nEND\n", KrlUnsupportedError,
-     f"prog.src:3:3: {UNSUPPORTED}Gripper: an external routine (EXT); its code is not in this file"),
+     f"prog.src:3:3: {UNSUPPORTED}Gripper: an external routine (EXT); its code is not in "
+     "this file"),
     ("unknown routine", body("Gripper_Open()"), KrlUnsupportedError,
      f"prog.src:3:3: {UNSUPPORTED}Gripper_Open: no such routine in this file (mmkuka run knows "
      "the file's own DEFs, the Mech-Mind routines and MsgNotify/MsgState/MsgQuit)"),
