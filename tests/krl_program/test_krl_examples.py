@@ -11,24 +11,28 @@ from __future__ import annotations
 import importlib.util
 import re
 from collections.abc import Iterator
-from pathlib import Path
 from types import ModuleType
 
+import attrs
 import pytest
 from krl_testing import EXAMPLES, KRL_EXAMPLES, TEACHING_CELL
 
-from mmkuka.emulator import Emulator
+from mmkuka.emulator import Cell, Emulator, load_cell
 from mmkuka.krl_program import Outcome, run
 
+# The teaching cell without its reply delays (50 ms per feature): they show overlap in
+# multi_robot.py, and change nothing on the wire.
+QUICK_CELL: Cell = attrs.evolve(load_cell(TEACHING_CELL), delays={})
+
 # KRL program -> (Python example, its extra arguments, the emulator's cell)
-TWINS: dict[str, tuple[str, tuple[str, ...], Path | None]] = {
-    "single_part.src": ("single_part.py", (), TEACHING_CELL),
-    "late_serial_number.src": ("late_serial_number.py", (), TEACHING_CELL),
-    "continuous_mode.src": ("continuous_mode.py", (), TEACHING_CELL),
-    "switch_project.src": ("switch_project.py", (), TEACHING_CELL),
-    "error_handling.src": ("error_handling.py", (), TEACHING_CELL),
+TWINS: dict[str, tuple[str, tuple[str, ...], Cell | None]] = {
+    "single_part.src": ("single_part.py", (), QUICK_CELL),
+    "late_serial_number.src": ("late_serial_number.py", (), QUICK_CELL),
+    "continuous_mode.src": ("continuous_mode.py", (), QUICK_CELL),
+    "switch_project.src": ("switch_project.py", (), QUICK_CELL),
+    "error_handling.src": ("error_handling.py", (), QUICK_CELL),
     "calibration.src": ("calibration.py", ("--wait", "0"), None),
-    "several_parts.src": ("multi_robot.py", (), TEACHING_CELL),
+    "several_parts.src": ("multi_robot.py", (), QUICK_CELL),
 }
 
 
@@ -42,7 +46,7 @@ def load_example(name: str, monkeypatch: pytest.MonkeyPatch) -> ModuleType:
 
 
 def python_requests(
-    name: str, args: tuple[str, ...], cell: Path | None, monkeypatch: pytest.MonkeyPatch
+    name: str, args: tuple[str, ...], cell: Cell | None, monkeypatch: pytest.MonkeyPatch
 ) -> tuple[list[bytes], int]:
     module = load_example(name, monkeypatch)
     if name == "error_handling.py":
@@ -52,7 +56,7 @@ def python_requests(
         return [e.request for e in emulator.exchanges], status
 
 
-def krl_requests(program: str, cell: Path | None, **kwargs: object) -> tuple[list[bytes], Outcome]:
+def krl_requests(program: str, cell: Cell | None, **kwargs: object) -> tuple[list[bytes], Outcome]:
     with Emulator(cell=cell) as emulator:
         result = run(KRL_EXAMPLES / program, host=emulator.host, port=emulator.port, sleep=None,
                      **kwargs)  # type: ignore[arg-type]  # fmt: skip
@@ -84,9 +88,9 @@ def test_the_krl_program_sends_what_the_python_example_sends(
 
 
 def test_several_parts_sends_what_the_three_robots_send(monkeypatch: pytest.MonkeyPatch) -> None:
-    expected, status = python_requests("multi_robot.py", (), TEACHING_CELL, monkeypatch)
+    expected, status = python_requests("multi_robot.py", (), QUICK_CELL, monkeypatch)
     assert status == 0
-    seen, outcome = krl_requests("several_parts.src", TEACHING_CELL)
+    seen, outcome = krl_requests("several_parts.src", QUICK_CELL)
     assert outcome is Outcome.END
     # The robots run in parallel threads; one controller measures the parts in turn.
     # The project switch comes first in both; each part's own lines are in the same order.
@@ -98,16 +102,16 @@ def test_several_parts_sends_what_the_three_robots_send(monkeypatch: pytest.Monk
 
 
 def test_the_round_limit_cuts_the_series_short_in_both(monkeypatch: pytest.MonkeyPatch) -> None:
-    expected, status = python_requests("continuous_mode.py", ("--max-rounds", "2"), TEACHING_CELL,
+    expected, status = python_requests("continuous_mode.py", ("--max-rounds", "2"), QUICK_CELL,
                                        monkeypatch)  # fmt: skip
     assert status == 1
-    seen, outcome = krl_requests("continuous_mode.src", TEACHING_CELL, settings=["Max_Rounds=2"])
+    seen, outcome = krl_requests("continuous_mode.src", QUICK_CELL, settings=["Max_Rounds=2"])
     assert outcome is Outcome.HALT  # "the server still asks for more rounds"
     assert seen == expected and seen.count(b"803,3") == 2
 
 
 def test_retries_on_minus_99_resend_the_same_line() -> None:
-    with Emulator(cell=TEACHING_CELL) as emulator:
+    with Emulator(cell=QUICK_CELL) as emulator:
         emulator.inject("MSR_Start_Measure", "close", count=1)
         result = run(KRL_EXAMPLES / "error_handling.src", host=emulator.host, port=emulator.port,
                      sleep=None)  # fmt: skip

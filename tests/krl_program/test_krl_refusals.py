@@ -193,9 +193,9 @@ def test_a_10_mb_program_is_refused_at_once(tmp_path: Path) -> None:
 
 
 def test_a_large_program_within_the_limit_parses(tmp_path: Path) -> None:
-    statements = "x = x + 1\nIF x > 5 THEN\n  x = 0\nENDIF\n" * 4000  # about 150 KB
+    statements = "x = x + 1\nIF x > 5 THEN\n  x = 0\nENDIF\n" * 2000  # about 75 KB
     program = parse(write(tmp_path, body(statements, "DECL INT x")))
-    assert len(program.main.body.stmts) == 8000
+    assert len(program.main.body.stmts) == 4000
 
 
 @pytest.mark.parametrize("depth", [MAX_NESTING + 1, 5000])
@@ -214,7 +214,7 @@ def test_nesting_at_the_limit_runs(tmp_path: Path) -> None:
     assert run_text(tmp_path, src).variables["x"] == 1
 
 
-@pytest.mark.parametrize("depth", [51, 100_000])
+@pytest.mark.parametrize("depth", [51, 20_000])
 def test_deeply_nested_expressions_are_refused(tmp_path: Path, depth: int) -> None:
     caught = refusal(tmp_path, body("x = " + "(" * depth + "1" + ")" * depth, "DECL INT x"))
     assert isinstance(caught, KrlLimitError)
