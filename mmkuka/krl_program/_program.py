@@ -382,14 +382,7 @@ class _Checker:
                 raise self.error(
                     stmt, f"{routine.name} is a DEFFCT: use its value (x = {routine.name}(...))"
                 )
-            if len(stmt.args) != len(routine.params):
-                raise self.error(
-                    stmt,
-                    f"{routine.name} takes {len(routine.params)} argument(s), "
-                    f"{len(stmt.args)} given",
-                )
-            for arg, param in zip(stmt.args, routine.params, strict=True):
-                self._argument(arg, param.direction == "OUT", param.is_array, param.name, scope)
+            self._routine_args(stmt, routine, stmt.args, scope)
             return
         spec = MECH_MIND.get(key) or MESSAGES.get(key)
         if spec is not None:
@@ -426,6 +419,17 @@ class _Checker:
             "DEFs, the Mech-Mind routines and MsgNotify/MsgState/MsgQuit)",
         )
 
+    def _routine_args(
+        self, node: object, routine: ast.Routine, args: tuple[ast.Expr, ...], scope: _Scope
+    ) -> None:
+        """A call of one of the file's routines: the count, then each argument."""
+        if len(args) != len(routine.params):
+            raise self.error(
+                node, f"{routine.name} takes {len(routine.params)} argument(s), {len(args)} given"
+            )
+        for arg, param in zip(args, routine.params, strict=True):
+            self._argument(arg, param.direction == "OUT", param.is_array, param.name, scope)
+
     def _argument(
         self,
         arg: ast.Expr,
@@ -451,10 +455,12 @@ class _Checker:
 
     # -- expressions --
 
-    def _name(self, node: ast.Name, scope: _Scope, *, write: bool) -> None:
+    def _name(self, node: ast.Name, scope: _Scope, *, write: bool, indexed: bool = False) -> None:
         key = node.key
         if key.startswith("$"):
             system = SYSTEM_VARIABLES.get(key)
+            if system is not None and system[1] and not indexed:
+                raise self.error(node, f"{node.name} needs an index, e.g. {node.name}[1]")
             if system is None:
                 raise self.refuse(
                     node,
@@ -483,8 +489,6 @@ class _Checker:
     def _target(self, node: ast.Expr, scope: _Scope, *, string_value: bool = False) -> None:
         if isinstance(node, ast.Name):
             self._name(node, scope, write=True)
-            if node.key in SYSTEM_VARIABLES and SYSTEM_VARIABLES[node.key][1]:
-                raise self.error(node, f"{node.name} needs an index, e.g. {node.name}[1]")
         elif isinstance(node, ast.Index):
             self._indexed(node, scope, write=True)
         elif isinstance(node, ast.Member):
@@ -500,7 +504,7 @@ class _Checker:
     def _indexed(self, node: ast.Index, scope: _Scope, *, write: bool) -> None:
         base = node.base
         if isinstance(base, ast.Name):
-            self._name(base, scope, write=write)
+            self._name(base, scope, write=write, indexed=True)
             system = SYSTEM_VARIABLES.get(base.key)
             if system is not None:
                 if not system[1]:
@@ -517,7 +521,7 @@ class _Checker:
     def _whole(self, node: ast.WholeArray, scope: _Scope, *, write: bool) -> None:
         if not isinstance(node.base, ast.Name):
             raise self.error(node, "[] follows an array's name")
-        self._name(node.base, scope, write=write)
+        self._name(node.base, scope, write=write, indexed=True)
         if node.base.key in SYSTEM_VARIABLES:
             raise self.refuse(node, f"{node.base.name}[] as a whole")
 
@@ -537,8 +541,6 @@ class _Checker:
     def _value(self, node: ast.Expr, scope: _Scope, *, allow_whole: bool = False) -> None:
         if isinstance(node, ast.Name):
             self._name(node, scope, write=False)
-            if node.key in SYSTEM_VARIABLES and SYSTEM_VARIABLES[node.key][1]:
-                raise self.error(node, f"{node.name} needs an index, e.g. {node.name}[1]")
         elif isinstance(node, ast.Index):
             self._indexed(node, scope, write=False)
         elif isinstance(node, ast.Member):
@@ -580,14 +582,7 @@ class _Checker:
                 raise self.error(
                     node, f"{routine.name} is a DEF: it has no value; call it as a statement"
                 )
-            if len(node.args) != len(routine.params):
-                raise self.error(
-                    node,
-                    f"{routine.name} takes {len(routine.params)} argument(s), "
-                    f"{len(node.args)} given",
-                )
-            for arg, param in zip(node.args, routine.params, strict=True):
-                self._argument(arg, param.direction == "OUT", param.is_array, param.name, scope)
+            self._routine_args(node, routine, node.args, scope)
             return
         builtin = FUNCTIONS.get(key)
         if builtin is not None:

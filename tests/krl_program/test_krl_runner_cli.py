@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -30,11 +31,9 @@ def mmkuka(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, st
 
 
 def in_order(text: str, expected: list[str]) -> None:
-    position = 0
-    for item in expected:
-        found = text.find(item, position)
-        assert found != -1, f"{item!r} missing (or out of order) in:\n{text}"
-        position = found + len(item)
+    """Each of ``expected`` occurs in ``text``, in this order."""
+    pattern = ".*?".join(re.escape(item) for item in expected)
+    assert re.search(pattern, text, re.DOTALL), f"not all of {expected} in order in:\n{text}"
 
 
 @pytest.fixture
