@@ -976,8 +976,8 @@ class Interpreter:
         if var is None:
             var = self.module.get(key)
         if var is None:
-            where = frame.routine.name if frame.routine is not None else "the .dat file"
-            raise Fault(KrlNameError, f"{node.name} is not declared (in {where} or the .dat file)")
+            where = f"{frame.routine.name} or " if frame.routine is not None else ""
+            raise Fault(KrlNameError, f"{node.name} is not declared (in {where}the .dat file)")
         return var
 
     def _signal(self, node: ast.Index, frame: _Frame) -> _Signal:
