@@ -132,6 +132,8 @@ class SessionEvent:
 
 @attrs.frozen
 class MotionEvent:
+    """The robot interface executed a motion of the program (reached or not)."""
+
     motion: MotionRecord
 
 
@@ -145,6 +147,8 @@ class CalibrationEvent:
 
 @attrs.frozen
 class MessageEvent:
+    """A message routine ran (``MsgNotify``, ``MsgState``, ``MsgQuit``)."""
+
     message: Message
 
 

@@ -65,6 +65,7 @@ class Outcome(enum.Enum):
 
     @property
     def exit_code(self) -> int:
+        """The exit status ``mmkuka run`` gives: 0, 1, 3, 4 or 130."""
         return {"end": 0, "halt": 1, "error": 3, "max_steps": 4, "stopped": 130}[self.value]
 
 

@@ -26,7 +26,7 @@ def test_help_lists_every_sub_command(capsys: pytest.CaptureFixture[str]) -> Non
     with pytest.raises(SystemExit):
         main(["--help"])
     out = capsys.readouterr().out
-    assert COMMAND_MODULES == ("demo", "emulator", "calibrate", "send", "proxy", "profile")
+    assert COMMAND_MODULES == ("demo", "emulator", "calibrate", "send", "proxy", "profile", "run")
     for name in COMMAND_MODULES:
         assert f"    {name}" in out
 
