@@ -12,8 +12,10 @@ re-raise a :class:`~mmkuka.ConfigError` naming the file and key.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import TypeVar
 
-from mmkuka._errors import InvalidArgument
+from mmkuka._errors import ConfigError, InvalidArgument, show_value
 
 __all__ = [
     "MAX_SECONDS",
@@ -21,6 +23,7 @@ __all__ = [
     "check_int",
     "check_real",
     "check_seconds",
+    "in_file",
 ]
 
 MAX_SECONDS = 3600.0
@@ -77,6 +80,19 @@ def check_seconds(name: str, value: object, *, allow_zero: bool = False) -> floa
     if number == 0 and not allow_zero:
         raise InvalidArgument(name, value, rule)
     return number
+
+
+_T = TypeVar("_T")
+
+
+def in_file(where: str, check: Callable[..., _T], value: object, *rule: object) -> _T:
+    """Run ``check(where, value, *rule)`` on a value read from a file (cell, profile,
+    history); a broken rule becomes a :class:`~mmkuka.ConfigError` naming ``where``
+    (the file and key) instead of an argument."""
+    try:
+        return check(where, value, *rule)
+    except InvalidArgument as exc:
+        raise ConfigError(f"{where}: {show_value(value)} {exc.rule}") from None
 
 
 def _range(minimum: int, maximum: int) -> str:

@@ -46,14 +46,12 @@ from lxml import etree
 
 from mmkuka._errors import ConfigError
 from mmkuka._files import read_capped
-from mmkuka.protocol._framing import EOS_MAX_ALTERNATIVES, EOS_MAX_CODES, parse_eos
+from mmkuka.protocol._framing import check_eos, parse_eos
 
 __all__ = [
     "DEFAULT_CONFIG_NAME",
     "MAX_CONFIG_BYTES",
-    "Buffering",
     "EkiConfig",
-    "Messages",
     "ReceiveElement",
     "bundled_config_path",
     "find_config",
@@ -80,14 +78,7 @@ _SIZE_RANGE = (1, 65534)
 # a reply, and 0 would leave none: no call could use it.
 _TIMEOUT_MS_RANGE = (0, 3_600_000)
 _RECEIVE_MS_RANGE = (1, 3_600_000)
-# The manual shows one or two alternatives; a cap keeps a hostile file from handing the
-# record framer thousands of strings to search for. The rules live with parse_eos.
-_EOS_MAX_CODES = EOS_MAX_CODES
-_EOS_MAX_ALTERNATIVES = EOS_MAX_ALTERNATIVES
-
 _DEFAULT_BUFFSIZE = 16384
-_DEFAULT_BUFFERING_MODE = "FIFO"
-_DEFAULT_BUFFERING_LIMIT = 16
 _DEFAULT_CONNECT_MS = 2000
 _DEFAULT_RECEIVE_MS = 5000
 
@@ -154,12 +145,6 @@ def _str(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
         raise TypeError(f"{_where(instance, attribute)}: expected str, got {value!r}")
 
 
-def _upper_str(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
-    _nonempty_str(instance, attribute, value)
-    if value != value.upper():
-        raise ConfigError(f"{_where(instance, attribute)}: {value!r} must be upper case")
-
-
 _HOST_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)\Z")
 
 
@@ -180,40 +165,23 @@ def _host(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None
         )
 
 
-def _buffering_mode(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
-    _str(instance, attribute, value)
-    if value not in _BUFFERING_MODES:
-        raise ConfigError(f"{_where(instance, attribute)}: {value!r} is not FIFO or LIFO")
-
-
-def _eos_tuple(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
-    if not isinstance(value, tuple) or not all(isinstance(x, bytes) for x in value):
-        raise TypeError(f"{_where(instance, attribute)}: expected a tuple of bytes, got {value!r}")
-    if len(value) > _EOS_MAX_ALTERNATIVES:
-        raise ConfigError(
-            f"{_where(instance, attribute)}: {len(value)} alternatives, "
-            f"at most {_EOS_MAX_ALTERNATIVES}"
-        )
-    for alt in value:
-        if not 1 <= len(alt) <= _EOS_MAX_CODES:
-            raise ConfigError(
-                f"{_where(instance, attribute)}: {alt!r} must be 1..{_EOS_MAX_CODES} bytes"
-            )
-
-
-def _stream_element(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
-    if not isinstance(value, ReceiveElement):
-        raise TypeError(f"{_where(instance, attribute)}: expected ReceiveElement, got {value!r}")
-    if value.type != "STREAM":
-        raise ConfigError(
-            f"{_where(instance, attribute)}: type {value.type!r} is not supported; "
-            "mmkuka needs a STREAM element"
-        )
-    if not value.eos:
-        raise ConfigError(f"{_where(instance, attribute)}: a STREAM element needs an EOS")
-
-
 # --------------------------------------------------------------------------- data classes
+
+
+def _stream_type(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
+    _nonempty_str(instance, attribute, value)
+    if value != "STREAM":
+        raise ConfigError(
+            f"{_where(instance, attribute)}: {_show(value)} is not supported; mmkuka needs "
+            "Type STREAM (records ended by an EOS)"
+        )
+
+
+def _checked_eos(instance: object, attribute: attrs.Attribute[Any], value: Any) -> None:
+    try:
+        check_eos(value)  # the one set of EOS rules, shared with parse_eos
+    except ValueError as exc:
+        raise ConfigError(f"{_where(instance, attribute)}: {exc}") from None
 
 
 @attrs.frozen
@@ -226,44 +194,13 @@ class ReceiveElement:
         set_flag: The ``Set_Flag`` (1..4096) switched on while a complete record waits
             to be read, or ``None`` if the file gives none.
         eos: The end-of-record alternatives in file order; ``EOS="13,10|13|10"`` becomes
-            ``(b"\\r\\n", b"\\r", b"\\n")``. Each is 1..32 bytes.
-        size: The ``Size`` attribute (1..65534) if present, else ``None``.
+            ``(b"\\r\\n", b"\\r", b"\\n")`` (the rules: :func:`mmkuka.protocol.parse_eos`).
     """
 
     tag: str = attrs.field(validator=_nonempty_str)
-    type: str = attrs.field(validator=_upper_str)
+    type: str = attrs.field(validator=_stream_type)
     set_flag: int | None = attrs.field(validator=_int_range(*_FLAG_RANGE, optional=True))
-    eos: tuple[bytes, ...] = attrs.field(validator=_eos_tuple)
-    size: int | None = attrs.field(validator=_int_range(*_SIZE_RANGE, optional=True))
-
-
-@attrs.frozen
-class Buffering:
-    """The ``<BUFFERING Mode Limit>`` setting.
-
-    Attributes:
-        mode: ``"FIFO"`` or ``"LIFO"``: which complete record is read first.
-        limit: The most complete records held (1..512).
-    """
-
-    mode: str = attrs.field(validator=_buffering_mode)
-    limit: int = attrs.field(validator=_int_range(*_BUFFERING_LIMIT_RANGE))
-
-
-@attrs.frozen
-class Messages:
-    """The ``<MESSAGES Display Logging>`` setting, kept as written.
-
-    mmkuka does not act on it; it is carried so tools can show it. An attribute missing
-    from the file is the empty string (the controller's own default applies).
-
-    Attributes:
-        display: The ``Display`` attribute, e.g. ``"disabled"``.
-        logging: The ``Logging`` attribute, e.g. ``"error"``.
-    """
-
-    display: str = attrs.field(validator=_str)
-    logging: str = attrs.field(validator=_str)
+    eos: tuple[bytes, ...] = attrs.field(validator=lambda i, a, v: _checked_eos(i, a, v))
 
 
 @attrs.frozen
@@ -283,11 +220,14 @@ class EkiConfig:
         connect_timeout_s: ``<TIMEOUT Connect>``, converted from ms to seconds.
         receive_timeout_s: ``<TIMEOUT Receive>``, converted from ms to seconds.
         alive_flag: ``<ALIVE Set_Flag>`` (1..4096), ON while connected, or ``None``.
-        buffering: ``<BUFFERING>``: order and count of complete records held.
         buffsize_limit: ``<BUFFSIZE Limit>`` (1..65534): the most bytes held without a
             complete record.
-        messages: ``<MESSAGES>``, or ``None`` if the file has none.
         receive: The single STREAM receive element.
+
+    ``<BUFFERING>``, ``<MESSAGES>`` and the element's ``Size`` are checked when the file
+    is read (a controller would refuse a malformed one too) but not kept: mmkuka reads
+    each record as it arrives (there is no queue to order or bound), shows no pendant
+    messages, and frames STREAM records by their EOS alone.
     """
 
     source: str = attrs.field(validator=_nonempty_str)
@@ -297,12 +237,8 @@ class EkiConfig:
     connect_timeout_s: float = attrs.field(validator=_seconds_in(*_TIMEOUT_MS_RANGE))
     receive_timeout_s: float = attrs.field(validator=_seconds_in(*_RECEIVE_MS_RANGE))
     alive_flag: int | None = attrs.field(validator=_int_range(*_FLAG_RANGE, optional=True))
-    buffering: Buffering = attrs.field(validator=attrs.validators.instance_of(Buffering))
     buffsize_limit: int = attrs.field(validator=_int_range(*_BUFFSIZE_RANGE))
-    messages: Messages | None = attrs.field(
-        validator=attrs.validators.optional(attrs.validators.instance_of(Messages))
-    )
-    receive: ReceiveElement = attrs.field(validator=_stream_element)
+    receive: ReceiveElement = attrs.field(validator=attrs.validators.instance_of(ReceiveElement))
 
     @property
     def eos(self) -> tuple[bytes, ...]:
@@ -501,12 +437,9 @@ class _Internal:
     """The <INTERNAL> settings while parsing, preset to the defaults."""
 
     alive_flag: int | None = None
-    mode: str = _DEFAULT_BUFFERING_MODE
-    limit: int = _DEFAULT_BUFFERING_LIMIT
     buffsize: int = _DEFAULT_BUFFSIZE
     connect_ms: int = _DEFAULT_CONNECT_MS
     receive_ms: int = _DEFAULT_RECEIVE_MS
-    messages: Messages | None = None
 
 
 class _Parser:
@@ -671,9 +604,7 @@ class _Parser:
             connect_timeout_s=settings.connect_ms / 1000,
             receive_timeout_s=settings.receive_ms / 1000,
             alive_flag=settings.alive_flag,
-            buffering=Buffering(mode=settings.mode, limit=settings.limit),
             buffsize_limit=settings.buffsize,
-            messages=settings.messages,
             receive=self.receive(receive),
         )
 
@@ -692,17 +623,12 @@ class _Parser:
         buffering = self.optional(found, "BUFFERING")
         if buffering is not None:
             attributes = self.attributes(buffering, {"MODE": "Mode", "LIMIT": "Limit"})
-            if "Mode" in attributes:
-                mode = attributes["Mode"].strip().upper()
-                if mode not in _BUFFERING_MODES:
-                    raise self.error(
-                        "<BUFFERING Mode>", f"{_show(attributes['Mode'])} is not FIFO or LIFO"
-                    )
-                out.mode = mode
-            if "Limit" in attributes:
-                out.limit = self.integer(
-                    "<BUFFERING Limit>", attributes["Limit"], *_BUFFERING_LIMIT_RANGE
+            if "Mode" in attributes and attributes["Mode"].strip().upper() not in _BUFFERING_MODES:
+                raise self.error(
+                    "<BUFFERING Mode>", f"{_show(attributes['Mode'])} is not FIFO or LIFO"
                 )
+            if "Limit" in attributes:
+                self.integer("<BUFFERING Limit>", attributes["Limit"], *_BUFFERING_LIMIT_RANGE)
 
         buffsize = self.optional(found, "BUFFSIZE")
         if buffsize is not None:
@@ -726,11 +652,7 @@ class _Parser:
 
         messages = self.optional(found, "MESSAGES")
         if messages is not None:
-            attributes = self.attributes(messages, {"DISPLAY": "Display", "LOGGING": "Logging"})
-            out.messages = Messages(
-                display=attributes.get("Display", "").strip(),
-                logging=attributes.get("Logging", "").strip(),
-            )
+            self.attributes(messages, {"DISPLAY": "Display", "LOGGING": "Logging"})
 
         protocol = self.optional(found, "PROTOCOL")
         if protocol is not None:
@@ -772,25 +694,16 @@ class _Parser:
         if not tag:
             raise self.error("<ELEMENT Tag>", "is empty")
         kind = attributes["Type"].strip().upper()
-        if kind != "STREAM":
-            raise self.error(
-                "<ELEMENT Type>",
-                f"{_show(attributes['Type'])} is not supported; mmkuka needs Type STREAM "
-                "(records ended by an EOS)",
-            )
         set_flag = None
         if "Set_Flag" in attributes:
             set_flag = self.integer("<ELEMENT Set_Flag>", attributes["Set_Flag"], *_FLAG_RANGE)
-        size = None
         if "Size" in attributes:
-            size = self.integer("<ELEMENT Size>", attributes["Size"], *_SIZE_RANGE)
-        return ReceiveElement(
-            tag=tag,
-            type=kind,
-            set_flag=set_flag,
-            eos=self.eos("<ELEMENT EOS>", attributes["EOS"]),
-            size=size,
-        )
+            self.integer("<ELEMENT Size>", attributes["Size"], *_SIZE_RANGE)
+        eos = self.eos("<ELEMENT EOS>", attributes["EOS"])
+        try:
+            return ReceiveElement(tag=tag, type=kind, set_flag=set_flag, eos=eos)
+        except ConfigError as exc:  # the Type rule lives with ReceiveElement
+            raise self.error("<ELEMENT Type>", str(exc).split(": ", 1)[1]) from None
 
 
 def _declaration(data: bytes) -> re.Match[bytes] | None:

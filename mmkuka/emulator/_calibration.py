@@ -33,6 +33,7 @@ from typing import Any
 import attrs
 
 from mmkuka._calibration import JOINT_FIELDS, POSE_FIELDS, CalibrationPoint, Joints, Pose
+from mmkuka._checks import check_real, in_file
 from mmkuka._errors import ConfigError, InvalidArgument
 from mmkuka._status import Status
 from mmkuka.protocol._fields import FieldValue, format_float
@@ -251,9 +252,7 @@ def _point(value: object, where: str) -> CalibrationPoint:
 
 
 def _number(value: object, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where}: {value!r} must be a finite number")
-    return float(value)
+    return in_file(where, check_real, value)
 
 
 def calibration_settings_from_toml(table: Mapping[str, Any], source: str) -> CalibrationSettings:

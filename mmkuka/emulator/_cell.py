@@ -41,7 +41,6 @@ comments; in short::
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -50,6 +49,7 @@ from typing import Any
 
 import attrs
 
+from mmkuka._checks import check_int, check_real, in_file
 from mmkuka._errors import ConfigError
 from mmkuka._toml import read_toml
 from mmkuka.emulator._faults import Fault, fault_from_mapping
@@ -214,15 +214,11 @@ def _table(value: object, where: str) -> Mapping[str, Any]:
 
 
 def _int(value: object, where: str, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise ConfigError(f"{where}: {value!r} must be an integer {lo}..{hi}")
-    return value
+    return in_file(where, check_int, value, lo, hi, f"must be an integer {lo}..{hi}")
 
 
 def _float(value: object, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where}: {value!r} must be a finite number")
-    return float(value)
+    return in_file(where, check_real, value)
 
 
 def _item_value(value: object, where: str) -> float:

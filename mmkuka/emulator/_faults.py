@@ -32,13 +32,13 @@ the server never understood or never answered. ``process=True`` on ``no_reply`` 
 
 from __future__ import annotations
 
-import math
 import threading
 from collections.abc import Mapping
 from typing import Any
 
 import attrs
 
+from mmkuka._checks import check_int, check_seconds
 from mmkuka._errors import ConfigError
 from mmkuka.protocol._fields import KRL_INT_MAX, KRL_INT_MIN
 from mmkuka.protocol.profile import COMMANDS
@@ -90,20 +90,13 @@ def _optional_int(lo: int, hi: int) -> Any:
 
 def _int(lo: int, hi: int) -> Any:
     def check(instance: Fault, attribute: attrs.Attribute[Any], value: object) -> None:
-        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-            raise ValueError(f"Fault {attribute.name}={value!r} must be an integer {lo}..{hi}")
+        check_int(f"Fault {attribute.name}", value, lo, hi, f"must be an integer {lo}..{hi}")
 
     return check
 
 
 def _seconds(instance: Fault, attribute: attrs.Attribute[Any], value: object) -> None:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, (int, float))
-        or not math.isfinite(value)
-        or not 0 <= value <= _MAX_SECONDS
-    ):
-        raise ValueError(f"Fault {attribute.name}={value!r} must be seconds, 0..{_MAX_SECONDS}")
+    check_seconds(f"Fault {attribute.name}", value, allow_zero=True)
 
 
 def _echo(instance: Fault, attribute: attrs.Attribute[Any], value: object) -> None:

@@ -78,6 +78,7 @@ from typing import Any
 
 import attrs
 
+from mmkuka._checks import check_int, check_real
 from mmkuka._status import Status
 from mmkuka.emulator._cell import Cell, Item, Part
 from mmkuka.protocol._fields import FieldValue
@@ -331,15 +332,11 @@ def _list(value: object, what: str) -> list[object]:
 
 
 def _int(value: object, what: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"{what} must be an integer, not {value!r}")
-    return value
+    return check_int(what, value, -(2**63), 2**63 - 1, "must be an integer")
 
 
 def _float(value: object, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{what} must be a number, not {value!r}")
-    return float(value)
+    return check_real(what, value)
 
 
 def _str(value: object, what: str) -> str:

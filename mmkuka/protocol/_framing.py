@@ -19,6 +19,7 @@ __all__ = [
     "EOS_MAX_CODES",
     "PADDING",
     "LineBuffer",
+    "check_eos",
     "parse_eos",
 ]
 
@@ -84,7 +85,25 @@ def parse_eos(text: str) -> tuple[bytes, ...]:
                 )
             values.append(int(code))
         result.append(bytes(values))
-    return tuple(result)
+    return check_eos(tuple(result))
+
+
+def check_eos(eos: tuple[bytes, ...]) -> tuple[bytes, ...]:
+    """Check end strings given as bytes (the rules of :func:`parse_eos`).
+
+    Raises:
+        ValueError: no end string, more than :data:`EOS_MAX_ALTERNATIVES`, or one that
+            is empty or longer than :data:`EOS_MAX_CODES` bytes.
+        TypeError: not a tuple of bytes.
+    """
+    if not isinstance(eos, tuple) or not all(isinstance(end, bytes) for end in eos):
+        raise TypeError(f"EOS must be a tuple of bytes, not {eos!r}"[:120])
+    if not 1 <= len(eos) <= EOS_MAX_ALTERNATIVES:
+        raise ValueError(f"EOS has {len(eos)} alternatives; 1..{EOS_MAX_ALTERNATIVES} allowed")
+    for end in eos:
+        if not 1 <= len(end) <= EOS_MAX_CODES:
+            raise ValueError(f"EOS end string {end[:40]!r} must be 1..{EOS_MAX_CODES} bytes")
+    return eos
 
 
 _PREPARED: dict[tuple[bytes, ...], tuple[tuple[bytes, ...], int]] = {}

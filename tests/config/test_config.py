@@ -12,9 +12,7 @@ import pytest
 from mmkuka._config import (
     DEFAULT_CONFIG_NAME,
     MAX_CONFIG_BYTES,
-    Buffering,
     EkiConfig,
-    Messages,
     ReceiveElement,
     bundled_config_path,
     find_config,
@@ -89,13 +87,11 @@ def check_bundled(cfg: EkiConfig) -> None:
     assert cfg.ip == "192.168.174.1"
     assert cfg.port == 4000
     assert cfg.alive_flag == 20
-    assert cfg.buffering == Buffering(mode="FIFO", limit=256)
     assert cfg.buffsize_limit == 65534
     assert cfg.connect_timeout_s == 2.0
     assert cfg.receive_timeout_s == 5.0
-    assert cfg.messages == Messages(display="enable", logging="warning")  # the vendor's file
     assert cfg.receive == ReceiveElement(
-        tag="Buffer", type="STREAM", set_flag=30, eos=(b"\r\n", b"\r", b"\n"), size=None
+        tag="Buffer", type="STREAM", set_flag=30, eos=(b"\r\n", b"\r", b"\n")
     )
     assert cfg.eos == (b"\r\n", b"\r", b"\n")
     assert cfg.recv_flag == 30
@@ -325,13 +321,11 @@ def test_mixed_case_tags_and_attributes() -> None:
     assert cfg.ip == "10.1.2.3"
     assert cfg.port == 6000
     assert cfg.alive_flag == 7
-    assert cfg.buffering == Buffering(mode="LIFO", limit=32)
     assert cfg.buffsize_limit == 1024
     assert cfg.connect_timeout_s == 1.5
     assert cfg.receive_timeout_s == 0.25
-    assert cfg.messages == Messages(display="error", logging="warning")
     assert cfg.receive == ReceiveElement(
-        tag="Reply", type="STREAM", set_flag=40, eos=(b";",), size=100
+        tag="Reply", type="STREAM", set_flag=40, eos=(b";",)
     )
 
 
@@ -340,13 +334,10 @@ def test_defaults_when_optional_elements_absent() -> None:
     assert cfg.ip == "10.0.0.5"
     assert cfg.port == 5000
     assert cfg.alive_flag is None
-    assert cfg.buffering == Buffering(mode="FIFO", limit=16)
     assert cfg.buffsize_limit == 16384
     assert cfg.connect_timeout_s == 2.0
     assert cfg.receive_timeout_s == 5.0
-    assert cfg.messages is None
     assert cfg.recv_flag is None
-    assert cfg.receive.size is None
     assert cfg.eos == (b"\n",)
 
 
@@ -358,11 +349,9 @@ def test_defaults_for_absent_attributes() -> None:
     )
     cfg = parse_config(data)
     assert cfg.alive_flag is None
-    assert cfg.buffering == Buffering(mode="FIFO", limit=16)
     assert cfg.buffsize_limit == 16384
     assert cfg.connect_timeout_s == 2.0
     assert cfg.receive_timeout_s == 0.1
-    assert cfg.messages == Messages(display="", logging="")
 
 
 def test_whitespace_around_values_is_accepted() -> None:
@@ -619,11 +608,6 @@ def test_objects_are_frozen() -> None:
         cfg.port = 1  # type: ignore[misc]
     with pytest.raises(attrs.exceptions.FrozenInstanceError):
         cfg.receive.eos = ()  # type: ignore[misc]
-    with pytest.raises(attrs.exceptions.FrozenInstanceError):
-        cfg.buffering.limit = 1  # type: ignore[misc]
-    assert cfg.messages is not None
-    with pytest.raises(attrs.exceptions.FrozenInstanceError):
-        cfg.messages.display = "x"  # type: ignore[misc]
     assert hash(cfg) == hash(parse_config(V))
     assert cfg == parse_config(V)
 
@@ -677,24 +661,16 @@ def test_hand_built_objects_are_validated() -> None:
         attrs.evolve(good, receive=attrs.evolve(good.receive, type="BYTE"))
     with pytest.raises(ConfigError, match="EOS"):
         attrs.evolve(good, receive=attrs.evolve(good.receive, eos=()))
+    with pytest.raises(ConfigError, match="eos: EOS end string"):
+        ReceiveElement(tag="B", type="STREAM", set_flag=None, eos=(b"",))
+    with pytest.raises(ConfigError, match=r"must be 1\.\.32 bytes"):
+        ReceiveElement(tag="B", type="STREAM", set_flag=None, eos=(b"x" * 33,))
     with pytest.raises(TypeError):
-        attrs.evolve(good, buffering=(16, "FIFO"))  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="mode"):
-        Buffering(mode="fifo", limit=16)
-    with pytest.raises(ConfigError, match="limit"):
-        Buffering(mode="FIFO", limit=513)
-    with pytest.raises(ConfigError, match="eos"):
-        ReceiveElement(tag="B", type="STREAM", set_flag=None, eos=(b"",), size=None)
-    with pytest.raises(ConfigError, match="eos"):
-        ReceiveElement(tag="B", type="STREAM", set_flag=None, eos=(b"x" * 33,), size=None)
-    with pytest.raises(TypeError):
-        ReceiveElement(tag="B", type="STREAM", set_flag=None, eos=[b"\n"], size=None)  # type: ignore[arg-type]
+        ReceiveElement(tag="B", type="STREAM", set_flag=None, eos=[b"\n"])  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="type"):
-        ReceiveElement(tag="B", type="stream", set_flag=None, eos=(b"\n",), size=None)
+        ReceiveElement(tag="B", type="stream", set_flag=None, eos=(b"\n",))
     with pytest.raises(ConfigError, match="set_flag"):
-        ReceiveElement(tag="B", type="STREAM", set_flag=4097, eos=(b"\n",), size=None)
-    with pytest.raises(TypeError):
-        Messages(display=None, logging="error")  # type: ignore[arg-type]
+        ReceiveElement(tag="B", type="STREAM", set_flag=4097, eos=(b"\n",))
 
 
 def test_hand_built_config_equals_parsed() -> None:
@@ -706,11 +682,9 @@ def test_hand_built_config_equals_parsed() -> None:
         connect_timeout_s=2.0,
         receive_timeout_s=5.0,
         alive_flag=20,
-        buffering=Buffering(mode="FIFO", limit=256),
         buffsize_limit=65534,
-        messages=Messages(display="disabled", logging="error"),
         receive=ReceiveElement(
-            tag="Buffer", type="STREAM", set_flag=30, eos=(b"\r\n", b"\r", b"\n"), size=None
+            tag="Buffer", type="STREAM", set_flag=30, eos=(b"\r\n", b"\r", b"\n")
         ),
     )
     assert built == parse_config(V)
