@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
 from mmkuka import FailedCount, KrlSession, describe
@@ -24,10 +23,10 @@ from mmkuka import FailedCount, KrlSession, describe
 if TYPE_CHECKING:  # for the annotations only: see server_from_args for the import
     from mmkuka.emulator import Emulator
 
-#: The cell the examples are written against (parts, features, projects, judgements).
-#: A running server reproduces it with
-#: ``mmkuka emulator --cell examples/teaching_cell.toml --port 4000``.
-TEACHING_CELL = Path(__file__).with_name("teaching_cell.toml")
+#: The cell the examples are written against (parts, features, projects, judgements):
+#: the bundled cell ``teaching`` (mmkuka/emulator/cells/teaching.toml). A running
+#: server reproduces it with ``mmkuka emulator --cell teaching``.
+TEACHING_CELL = "teaching"
 
 
 def example_parser(doc: str | None) -> argparse.ArgumentParser:
@@ -87,7 +86,7 @@ def server_from_args(
     stack: contextlib.ExitStack,
     args: argparse.Namespace,
     *,
-    cell: Path | None = TEACHING_CELL,
+    cell: str | None = TEACHING_CELL,
     announce: bool = True,
 ) -> Server:
     """Start an in-process emulator unless ``--host`` or ``--port`` names a server.
@@ -101,7 +100,8 @@ def server_from_args(
         stack: The example's exit stack; the emulator is entered into it.
         args: Options from :func:`parse_args`: ``host`` and ``port`` (either may be
             ``None``; a missing one is 127.0.0.1, or 4000, the XML file's port).
-        cell: The emulator's cell; ``None`` for the emulator's built-in one.
+        cell: The emulator's cell (a bundled cell name or a path); ``None`` for the
+            emulator's built-in one.
         announce: Print which server it is: ``in-process emulator on H:P (cell C)``
             or ``server H:P``. calibration.py says so in its own first line instead.
 
@@ -119,7 +119,7 @@ def server_from_args(
 
     emulator = stack.enter_context(Emulator(cell=cell))
     if announce:
-        which = f"cell {cell.name}" if cell is not None else "built-in cell"
+        which = f"cell {cell}" if cell is not None else "built-in cell"
         print(f"in-process emulator on {emulator.host}:{emulator.port} ({which})")
     return Server(emulator.host, emulator.port, emulator)
 

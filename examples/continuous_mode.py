@@ -10,8 +10,8 @@ never says 0 cannot keep the cell busy forever::
     python examples/continuous_mode.py --max-rounds 2   # the limit cuts the series short
     python examples/continuous_mode.py --host 127.0.0.1 --port 4000
 
-Part 3 of examples/teaching_cell.toml has ``rounds = 3`` (start a running server
-with ``mmkuka emulator --cell examples/teaching_cell.toml --port 4000``).
+Part 3 of the teaching cell has ``rounds = 3`` (start a running server
+with ``mmkuka emulator --cell teaching``).
 """
 
 from __future__ import annotations

@@ -9,9 +9,9 @@ request and reply lines, the OUT values and ``session.last_error``::
     python examples/error_handling.py                               # in-process
     python examples/error_handling.py --host 127.0.0.1 --port 4000  # running server
 
-Against a running server (``mmkuka emulator --cell examples/teaching_cell.toml
---port 4000``) the cases that need fault injection (8021 and -99 from a misbehaving
-server) are skipped: only an in-process emulator can be told to misbehave.
+Against a running server (``mmkuka emulator --cell teaching``) the cases that need
+fault injection (8021 and -99 from a misbehaving server) are skipped: only an
+in-process emulator can be told to misbehave.
 """
 
 from __future__ import annotations

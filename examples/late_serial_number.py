@@ -9,7 +9,7 @@ to show that part with ``MSR_View_Piece_Data``::
     python examples/late_serial_number.py                               # in-process
     python examples/late_serial_number.py --host 127.0.0.1 --port 4000  # running server
 
-(a running server: ``mmkuka emulator --cell examples/teaching_cell.toml --port 4000``)
+(a running server: ``mmkuka emulator --cell teaching``)
 """
 
 from __future__ import annotations

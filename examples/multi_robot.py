@@ -14,9 +14,8 @@ made *last*, by any thread, so threads must not use them::
     python examples/multi_robot.py
     python examples/multi_robot.py --host 127.0.0.1 --port 4000
 
-Parts 4, 5 and 6 of examples/teaching_cell.toml; each 802 takes 50 ms there, so the
-robots visibly overlap. (A running server: ``mmkuka emulator --cell
-examples/teaching_cell.toml --port 4000``.)
+Parts 4, 5 and 6 of the teaching cell; each 802 takes 50 ms there, so the
+robots visibly overlap. (A running server: ``mmkuka emulator --cell teaching``.)
 """
 
 from __future__ import annotations

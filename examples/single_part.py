@@ -7,8 +7,8 @@ This is the documented single-execution sequence a KUKA program runs for each pa
     python examples/single_part.py --host 127.0.0.1 --port 4000  # a running server
 
 Against a running server, start it with the examples' cell first:
-``mmkuka emulator --cell examples/teaching_cell.toml --port 4000``. Part 1 of that
-cell has features 1..3 and is judged NG (Failed_Count[1..3] = [2, 1, 0]).
+``mmkuka emulator --cell teaching``. Part 1 of that cell has features 1..3 and is
+judged NG (Failed_Count[1..3] = [2, 1, 0]).
 """
 
 from __future__ import annotations

@@ -9,9 +9,8 @@ robot program switches only between parts, never in the middle of one::
     python examples/switch_project.py
     python examples/switch_project.py --host 127.0.0.1 --port 4000
 
-In examples/teaching_cell.toml, part 2 belongs to project 2 only (``projects = [2]``);
-part 1 to both. (A running server: ``mmkuka emulator --cell
-examples/teaching_cell.toml --port 4000``.)
+In the teaching cell, part 2 belongs to project 2 only (``projects = [2]``);
+part 1 to both. (A running server: ``mmkuka emulator --cell teaching``.)
 """
 
 from __future__ import annotations

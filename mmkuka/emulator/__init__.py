@@ -9,7 +9,8 @@ Start it from Python (tests, teaching)::
         emulator.history                  # finished parts, item values, judgements
         emulator.exchanges                # every request and reply, timestamped
 
-or from a shell: ``mmkuka emulator --port 4000 --cell examples/cell.toml``.
+or from a shell: ``mmkuka emulator --cell teaching`` (127.0.0.1:4000). A cell is a
+TOML file or the name of one that ships with mmkuka (:func:`bundled_cell_names`).
 
 * :mod:`mmkuka.emulator._cell` — the cell file (projects, parts, features, items);
 * :mod:`mmkuka.emulator._state` — the state machine and its rules;
@@ -25,6 +26,7 @@ from mmkuka.emulator._cell import (
     Item,
     Part,
     RandomDeviation,
+    bundled_cell_names,
     cell_from_mapping,
     default_cell,
     load_cell,
@@ -48,6 +50,7 @@ __all__ = [
     "RandomDeviation",
     "RecordedExchange",
     "TaskView",
+    "bundled_cell_names",
     "cell_from_mapping",
     "default_cell",
     "fault_from_mapping",

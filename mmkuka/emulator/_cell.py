@@ -2,8 +2,9 @@
 
 A cell is read from a TOML file (:func:`load_cell`) or built from a mapping
 (:func:`cell_from_mapping`); :func:`default_cell` is the built-in one that makes
-every example of the seed work. ``examples/cell.toml`` documents every key with
-comments; in short::
+every example of the seed work. Cells that ship with mmkuka are named instead of a
+path (:func:`load_cell`): ``"example"`` documents every key with comments,
+``"teaching"`` is the cell of the teaching examples. In short::
 
     name = "my-cell"            # shown in logs
     seed = 0                    # mixed into every random deviation
@@ -61,6 +62,7 @@ __all__ = [
     "Item",
     "Part",
     "RandomDeviation",
+    "bundled_cell_names",
     "cell_from_mapping",
     "default_cell",
     "load_cell",
@@ -390,11 +392,45 @@ def cell_from_mapping(data: Mapping[str, Any], *, source: str = "<mapping>") -> 
     )
 
 
+BUILT_IN_CELL_NAME = "built-in"
+"""The name of :func:`default_cell` among the bundled cell names (its ``source``)."""
+
+_BUNDLED_CELLS_DIR = Path(__file__).with_name("cells")
+
+
+def bundled_cell_names() -> tuple[str, ...]:
+    """The names :func:`load_cell` accepts instead of a path, sorted.
+
+    ``"built-in"`` is :func:`default_cell`; every other name is a TOML file shipped in
+    the package (``mmkuka/emulator/cells/NAME.toml``).
+    """
+    shipped = sorted(p.stem for p in _BUNDLED_CELLS_DIR.glob("*.toml"))
+    return (BUILT_IN_CELL_NAME, *shipped)
+
+
+def _is_cell_name(value: str) -> bool:
+    # A name is a bare word: no directory part and no extension. Anything else is a
+    # path, so "teaching.toml" or "./teaching" is always a file of the user's.
+    seps = {"/", os.sep} | ({os.altsep} if os.altsep else set())
+    return bool(value) and "." not in value and not any(sep in value for sep in seps)
+
+
 def load_cell(path: str | os.PathLike[str] | Cell | None) -> Cell:
-    """Load a cell file; ``None`` gives :func:`default_cell`, a :class:`Cell` is returned as is.
+    """Load a cell by name or from a file.
+
+    Args:
+        path: ``None`` or ``"built-in"`` for :func:`default_cell`; the name of a cell
+            that ships with mmkuka (a bare word such as ``"teaching"`` or
+            ``"example"``, see :func:`bundled_cell_names`); a path to a TOML cell file
+            (a :class:`os.PathLike`, or a string with a directory part or a dot, e.g.
+            ``"my_cell.toml"`` or ``"./cell"``); or a :class:`Cell`, returned as is.
+
+    Returns:
+        The cell; its ``source`` is the file read, or ``"built-in"``.
 
     Raises:
-        ConfigError: unreadable or oversize file, invalid TOML, or any rule of
+        ConfigError: an unknown cell name (the message lists the bundled ones), an
+            unreadable or oversize file, invalid TOML, or any rule of
             :func:`cell_from_mapping`.
     """
     if path is None:
@@ -402,6 +438,17 @@ def load_cell(path: str | os.PathLike[str] | Cell | None) -> Cell:
     if isinstance(path, Cell):
         return path
     source = os.fspath(path)
+    if isinstance(path, str) and _is_cell_name(path):  # a Path is always a file
+        if source == BUILT_IN_CELL_NAME:
+            return default_cell()
+        bundled = _BUNDLED_CELLS_DIR / f"{source}.toml"
+        if not bundled.is_file():
+            raise ConfigError(
+                f"cell {source!r}: not a bundled cell (bundled: "
+                f"{', '.join(bundled_cell_names())}); a cell file is named by its path, "
+                f"e.g. {source}.toml or ./{source}"
+            )
+        source = str(bundled)
     data = read_toml(source, what="cell file", max_bytes=MAX_CELL_BYTES)
     return cell_from_mapping(data, source=source)
 
@@ -446,7 +493,7 @@ _DEFAULT_CELL = cell_from_mapping(
             "2": {"features": _default_features(5)},
         },
     },
-    source="built-in",
+    source=BUILT_IN_CELL_NAME,
 )
 
 

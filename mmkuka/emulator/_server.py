@@ -148,8 +148,10 @@ class Emulator:
     """A Mech-Metrics server for tests, benches and classrooms.
 
     Args:
-        cell: a :class:`~mmkuka.emulator._cell.Cell`, a cell file path, or None for
-            the built-in cell (:func:`~mmkuka.emulator._cell.default_cell`).
+        cell: a :class:`~mmkuka.emulator._cell.Cell`, a cell file path, the name of
+            a bundled cell (``"teaching"``, ``"example"``), or None for the built-in
+            cell (:func:`~mmkuka.emulator._cell.default_cell`); see
+            :func:`~mmkuka.emulator._cell.load_cell`.
         host: the address to bind; loopback by default (anything else is logged
             as a warning: the emulator has no authentication).
         port: the port; 0 picks a free one (read it from :attr:`port`).

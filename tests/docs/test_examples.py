@@ -23,7 +23,7 @@ from mmkuka.protocol import DEFAULT_PROFILE
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "examples"
-CELL = EXAMPLES / "teaching_cell.toml"
+CELL = "teaching"  # the bundled cell the examples are written against
 SIDE_BY_SIDE = EXAMPLES / "krl_side_by_side.md"
 TIMEOUT_S = 60
 
@@ -253,7 +253,7 @@ def test_every_example_is_tested() -> None:
 
 @pytest.fixture
 def server() -> Iterator[Emulator]:
-    """The emulator a user would start with ``mmkuka emulator --cell teaching_cell.toml``."""
+    """The emulator a user would start with ``mmkuka emulator --cell teaching``."""
     with Emulator(cell=CELL, host="127.0.0.1", port=0) as emulator:
         yield emulator
 

@@ -15,7 +15,13 @@ import pytest
 
 import mmkuka
 from mmkuka._config import bundled_config_path
-from mmkuka.emulator import Emulator, cell_from_mapping, default_cell, load_cell
+from mmkuka.emulator import (
+    Emulator,
+    bundled_cell_names,
+    cell_from_mapping,
+    default_cell,
+    load_cell,
+)
 from mmkuka.emulator._calibration import CalibrationDriver
 from mmkuka.protocol import profile_from_mapping
 
@@ -652,15 +658,44 @@ def test_history_record_as_dict(emu: Emulator) -> None:
 # -- the cell file ---------------------------------------------------------------------
 
 
+BUNDLED_CELLS = ROOT / "mmkuka" / "emulator" / "cells"
+
+
 def test_example_cell_file_loads_and_runs() -> None:
-    example = load_cell(ROOT / "examples" / "cell.toml")
+    example = load_cell("example")
+    assert example.source == str(BUNDLED_CELLS / "example.toml")
     assert example.name == "example-cell" and example.projects == (1, 2)
     assert example.parts[2].name == "bracket" and example.parts[2].rounds == 3
     assert example.delays == {"MSR_Measure_Feature": 0.05}
-    with Emulator(ROOT / "examples" / "cell.toml", host=HOST) as emulator:
+    with Emulator("example", host=HOST) as emulator:
         lines = [start_line(1), b"802,1,1\r\n", b"802,1,2\r\n", b"803,1\r\n"]
         assert wire(emulator.port, *lines)[-1] == b"803,8102,0,1,1,0\r\n"
         assert len(emulator.calibration.settings.points) == 6
+
+
+def test_bundled_cells_are_named_and_a_path_is_always_a_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    assert bundled_cell_names() == ("built-in", "example", "teaching")
+    assert load_cell("built-in") is default_cell()
+    assert load_cell("teaching").name == "teaching-cell"
+    # A file of the user's named like a bundled cell is reached by its path only.
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "teaching.toml").write_text('name = "mine"\n', encoding="utf-8")
+    (tmp_path / "teaching").write_text('name = "mine too"\n', encoding="utf-8")
+    assert load_cell("teaching.toml").name == "mine"
+    assert load_cell("./teaching").name == "mine too"
+    assert load_cell(Path("teaching")).name == "mine too"
+    assert load_cell("teaching").name == "teaching-cell"
+
+
+def test_an_unknown_cell_name_lists_the_bundled_ones() -> None:
+    with pytest.raises(mmkuka.ConfigError) as info:
+        load_cell("teachng")
+    assert str(info.value) == (
+        "cell 'teachng': not a bundled cell (bundled: built-in, example, teaching); "
+        "a cell file is named by its path, e.g. teachng.toml or ./teachng"
+    )
 
 
 BAD_CELLS = [
