@@ -22,10 +22,10 @@ The file is treated as untrusted input:
 Tag and attribute names are matched case-insensitively, because KUKA's own manual mixes
 ``<BUFFERING>`` and ``<Buffering>``.
 
-File lookup follows KRL: a bare ``XML_Name`` such as ``"XML_Kuka_MSR"`` means the file
-``XML_Kuka_MSR.xml``, matched case-sensitively, searched in an explicit directory, then
-the current working directory, then (for the bundled name only) the copy shipped with
-mmkuka. See :func:`find_config`.
+File lookup follows KRL: a bare ``XML_Name`` such as ``"XML_Kuka_MSR"`` (or the same
+name with ``.xml``) means the file ``XML_Kuka_MSR.xml``, matched case-sensitively,
+searched in an explicit directory, then the current working directory, then (for the
+bundled name only) the copy shipped with mmkuka. See :func:`find_config`.
 """
 
 from __future__ import annotations
@@ -348,9 +348,9 @@ def bundled_config_path() -> Path:
     return Path(__file__).resolve().parent.parent / _BUNDLED_FILENAME
 
 
-def _is_path_form(value: str) -> bool:
+def _has_directory_part(value: str) -> bool:
     seps = {"/", os.sep} | ({os.altsep} if os.altsep else set())
-    return any(sep in value for sep in seps) or value.lower().endswith(".xml")
+    return any(sep in value for sep in seps)
 
 
 def _lookup_in(directory: Path, filename: str, label: str) -> tuple[Path | None, str, str]:
@@ -360,7 +360,7 @@ def _lookup_in(directory: Path, filename: str, label: str) -> tuple[Path | None,
         (path or None, description of the place for the error, hint about a name that
         differs only in case or "").
     """
-    place = f"{directory} ({label})"
+    place = f"{directory / filename} ({label})"
     try:
         entries = os.listdir(directory)
     except OSError as exc:
@@ -371,7 +371,7 @@ def _lookup_in(directory: Path, filename: str, label: str) -> tuple[Path | None,
         candidate = directory / filename
         if candidate.is_file():
             return candidate, place, ""
-        return None, f"{place}: {filename} is not a regular file", ""
+        return None, f"{place}: not a regular file", ""
     near = sorted(e for e in entries if e.lower() == filename.lower())
     hint = f"{directory / near[0]} exists, but XML_Name is case-sensitive" if near else ""
     return None, place, hint
@@ -384,22 +384,26 @@ def find_config(
 ) -> Path:
     """Find the configuration file that ``MM_Init_Socket`` would load.
 
-    A bare name (no path separator and not ending in ``.xml``) is an ``XML_Name`` as
-    KRL passes it: the file ``<name>.xml``, matched case-sensitively even on
-    case-insensitive filesystems, searched in ``config_dir`` (if given), then the
-    current working directory, then, only for :data:`DEFAULT_CONFIG_NAME`, the bundled
-    copy (:func:`bundled_config_path`). Anything else is a path and is used as given.
-    The same rule applies to :class:`os.PathLike` values (``Path("./x")`` is ``"x"``).
+    A bare name (no directory part) is an ``XML_Name`` as KRL passes it, without the
+    extension: ``"XML_Kuka_MSR"`` means the file ``XML_Kuka_MSR.xml``. The same name
+    with its extension (``"XML_Kuka_MSR.xml"``) finds the same file. It is matched
+    case-sensitively even on case-insensitive filesystems, and searched in
+    ``config_dir`` (if given), then the current working directory, then, only for
+    :data:`DEFAULT_CONFIG_NAME`, the copy bundled with mmkuka
+    (:func:`bundled_config_path`). A value with a directory part is a path and is used
+    as given. The same rules apply to :class:`os.PathLike` values (``Path("./x")`` is
+    ``"x"``).
 
     Args:
-        name_or_path: An ``XML_Name`` such as ``"XML_Kuka_MSR"``, or a path.
+        name_or_path: An ``XML_Name`` such as ``"XML_Kuka_MSR"`` (with or without
+            ``.xml``), or a path.
         config_dir: A directory searched before the current working directory.
 
     Returns:
         The path of the file.
 
     Raises:
-        ConfigError: Nothing was found; the message lists the places searched.
+        ConfigError: Nothing was found; the message lists every file path tried.
         TypeError: ``name_or_path`` is not a str or a str path.
     """
     value = os.fspath(name_or_path)
@@ -408,20 +412,23 @@ def find_config(
     if not value.strip() or "\0" in value:
         raise ConfigError(f"XML_Name {value!r}: not a usable file name")
 
-    if _is_path_form(value):
+    if _has_directory_part(value):
         path = Path(value)
         if not path.is_file():
             reason = "is not a regular file" if path.exists() else "does not exist"
-            raise ConfigError(f"{path.name}: {path} {reason}")
+            raise ConfigError(f"{path.name}: {path} {reason} (a path is used as given)")
         return path
 
-    filename = value + ".xml"
+    # The robot names the file without its extension; the name with it is the same file.
+    has_suffix = value.lower().endswith(".xml")
+    filename = value if has_suffix else value + ".xml"
+    xml_name = value[: -len(".xml")] if has_suffix else value
     places: list[tuple[Path, str]] = []
     if config_dir is not None:
         places.append((Path(os.fspath(config_dir)), "config_dir"))
     with contextlib.suppress(OSError):  # a deleted working directory has nothing to search
         places.append((Path.cwd(), "current directory"))
-    if value == DEFAULT_CONFIG_NAME:
+    if filename == _BUNDLED_FILENAME:
         places.append((bundled_config_path().parent, "bundled with mmkuka"))
 
     searched: list[str] = []
@@ -433,7 +440,7 @@ def find_config(
         searched.append(place)
         if hint:
             hints.append(hint)
-    message = f"{filename}: XML_Name {value!r} not found; searched: " + "; ".join(searched)
+    message = f"{filename}: XML_Name {xml_name!r} not found; searched: " + "; ".join(searched)
     if hints:
         message += " (" + "; ".join(hints) + ")"
     raise ConfigError(message)

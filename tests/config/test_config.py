@@ -254,12 +254,48 @@ def test_path_form_used_directly(
     assert cfg.port == expected
 
 
-def test_path_form_upper_case_suffix_is_a_path(
+def test_a_name_with_its_extension_is_looked_up_like_the_bare_name(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.chdir(tmp_path)
     write(tmp_path, "CELL.XML", make_xml(port="999"))
-    assert find_config("CELL.XML") == Path("CELL.XML")
+    assert find_config("CELL.XML") == tmp_path / "CELL.XML"
+    # The robot's name for the bundled file, with or without .xml, finds the bundled copy.
+    assert find_config("XML_Kuka_MSR.xml") == bundled_config_path()
+    assert find_config("XML_Kuka_MSR") == bundled_config_path()
+    cfg_dir = write(tmp_path / "cfg", "Cell.xml", make_xml(port="1234")).parent
+    assert load_config("Cell.xml", config_dir=cfg_dir).port == 1234
+
+
+def test_every_not_found_message_lists_each_file_tried(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    gone = tmp_path / "gone"
+    monkeypatch.setattr("mmkuka._config.bundled_config_path", lambda: gone / "XML_Kuka_MSR.xml")
+    cfg_dir = tmp_path / "cfg"
+    cfg_dir.mkdir()
+    for name in ("XML_Kuka_MSR", "XML_Kuka_MSR.xml"):
+        with pytest.raises(ConfigError) as excinfo:
+            find_config(name, config_dir=cfg_dir)
+        assert str(excinfo.value) == (
+            "XML_Kuka_MSR.xml: XML_Name 'XML_Kuka_MSR' not found; searched: "
+            f"{cfg_dir / 'XML_Kuka_MSR.xml'} (config_dir); "
+            f"{tmp_path / 'XML_Kuka_MSR.xml'} (current directory); "
+            f"{gone / 'XML_Kuka_MSR.xml'} (bundled with mmkuka): "
+            "No such file or directory"
+        )
+    with pytest.raises(ConfigError) as excinfo:
+        find_config("Other.xml")
+    assert str(excinfo.value) == (
+        f"Other.xml: XML_Name 'Other' not found; searched: {tmp_path / 'Other.xml'} "
+        "(current directory)"
+    )
+    with pytest.raises(ConfigError) as excinfo:
+        find_config("sub/Other.xml")
+    assert str(excinfo.value) == (
+        "Other.xml: sub/Other.xml does not exist (a path is used as given)"
+    )
 
 
 def test_path_form_missing_names_the_path(tmp_path: Path) -> None:
