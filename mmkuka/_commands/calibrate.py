@@ -1,13 +1,15 @@
 """``mmkuka calibrate``: run a hand-eye calibration (701) with the simulated robot.
 
-Runs ``MM_Init_Socket`` for ``--xml`` and then ``MM_Calib(--move-type, --pos-jps,
---wait, --ext)`` with a :class:`~mmkuka._calibration.SimulatedRobot` at a neutral pose,
-printing one line per point and the final TOP_Status. Exit status 0 when the
-calibration finished (7101), 1 otherwise, 2 for a usage or configuration error.
+Runs ``MM_Init_Socket`` and then ``MM_Calib(--move-type, --pos-jps, --wait, --ext)``
+with a :class:`~mmkuka.SimulatedRobot` at a neutral pose, printing one line per point
+and the final TOP_Status. The server is found by the rule every command shares:
+127.0.0.1:4000 (an emulator on this machine) unless ``--xml`` or ``--host``/``--port``
+name another. Exit status 0 when the calibration finished (7101), 1 otherwise, 2 for a
+usage or configuration error (nothing is sent then).
 
-Example, against an emulator on this machine::
+Example, against ``mmkuka emulator`` on this machine::
 
-    mmkuka calibrate --host 127.0.0.1 --port 7000 --wait 0.1
+    mmkuka calibrate --wait 0.1
 """
 
 from __future__ import annotations
@@ -16,13 +18,17 @@ import argparse
 import sys
 from typing import Any
 
-from mmkuka._calibration import CalibrationStep, SimulatedRobot
-from mmkuka._config import DEFAULT_CONFIG_NAME, load_config
+from mmkuka._calibration import CalibrationStep, SimulatedRobot, check_calibration_args
+from mmkuka._client import check_seconds
+from mmkuka._commands._common import add_server_options, announce, fail, plain, resolve_server
 from mmkuka._errors import ConfigError, InvalidArgument
 from mmkuka._krl import MM_Init_Socket
 from mmkuka._status import Status, describe
 
-__all__ = ["register", "run"]
+__all__ = ["REPORTS_LOGGERS", "register", "run"]
+
+REPORTS_LOGGERS = ("mmkuka.krl", "mmkuka.calibration")
+"""This command prints TOP_Status and its reason itself (see :mod:`mmkuka._cli`)."""
 
 
 def register(subparsers: Any) -> None:
@@ -30,16 +36,9 @@ def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "calibrate",
         help="run a hand-eye calibration (701) with the simulated robot",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        description=plain(__doc__.split("\n\n")[1]) if __doc__ else None,
     )
-    parser.add_argument(
-        "--xml",
-        default=DEFAULT_CONFIG_NAME,
-        metavar="FILE",
-        help="EthernetKRL XML name or path (default: %(default)s)",
-    )
-    parser.add_argument("--host", help="server address (default: the XML's <IP>)")
-    parser.add_argument("--port", type=int, help="server port (default: the XML's <PORT>)")
+    add_server_options(parser)
     parser.add_argument(
         "--move-type",
         type=int,
@@ -83,35 +82,32 @@ def _print_step(step: CalibrationStep) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the calibration; returns the exit status."""
     try:
-        config = load_config(args.xml)
+        check_calibration_args(
+            args.move_type, args.pos_jps, args.wait, args.ext,
+            names=("--move-type", "--pos-jps", "--wait", "--ext"),
+        )  # fmt: skip
+        check_seconds("--timeout", args.timeout)
+        target = resolve_server(args)
+        config = target.config
         if config.alive_flag is None or config.recv_flag is None:
             raise ConfigError(f"{config.source}: needs <ALIVE Set_Flag> and a receive Set_Flag")
         session = MM_Init_Socket(
-            args.xml,
+            config.source,
             config.alive_flag,
             config.recv_flag,
             args.timeout,
-            host=args.host,
-            port=args.port,
+            host=target.host,
+            port=target.port,
         )
     except (ConfigError, InvalidArgument) as exc:
-        print(f"mmkuka calibrate: {exc}", file=sys.stderr)
-        return 2
+        return fail("calibrate", exc)
+    announce("calibrate", target)
     robot = SimulatedRobot()
-    print(f"calibrating against {session.client.transport.peer}, robot at {robot.pose}")
-    try:
-        with session:
-            status = session.MM_Calib(
-                args.move_type,
-                args.pos_jps,
-                args.wait,
-                args.ext,
-                robot=robot,
-                progress=_print_step,
-            )
-    except (ConfigError, InvalidArgument) as exc:
-        print(f"mmkuka calibrate: {exc}", file=sys.stderr)
-        return 2
+    print(f"calibrating against {target.host}:{target.port}, robot at {robot.pose}", flush=True)
+    with session:
+        status = session.MM_Calib(
+            args.move_type, args.pos_jps, args.wait, args.ext, robot=robot, progress=_print_step
+        )
     print(f"TOP_Status = {status} ({describe(status)})")
     if session.last_error is not None:
         print(f"reason: {session.last_error}", file=sys.stderr)

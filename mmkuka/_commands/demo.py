@@ -19,12 +19,18 @@ from collections.abc import Callable
 from typing import Any
 
 from mmkuka import _krl as krl
+from mmkuka._commands._common import fail
 from mmkuka._config import DEFAULT_CONFIG_NAME, bundled_config_path
-from mmkuka._errors import ConfigError
+from mmkuka._errors import ConfigError, InvalidArgument
 from mmkuka._status import describe
+from mmkuka.emulator._cell import bundled_cell_names
 from mmkuka.emulator._server import Emulator
+from mmkuka.protocol.codec import WireCodec
 
-__all__ = ["register", "run"]
+__all__ = ["REPORTS_LOGGERS", "register", "run"]
+
+REPORTS_LOGGERS = ("mmkuka.krl",)
+"""Every call's status and reason is printed by the demo itself (see :mod:`mmkuka._cli`)."""
 
 DEMO_NAME = "demo"
 DEMO_SN = "SN0001"
@@ -45,7 +51,12 @@ def register(subparsers: Any) -> None:
         "measurement cycle through the KRL functions, printing every call, the wire "
         "lines, the OUT values and the final judgement.",
     )
-    parser.add_argument("--cell", metavar="FILE", help="cell file (default: built-in cell)")
+    parser.add_argument(
+        "--cell",
+        metavar="NAME|FILE",
+        help=f"a bundled cell ({', '.join(bundled_cell_names())}) or a cell file "
+        "(default: built-in)",
+    )
     parser.add_argument("--profile", metavar="FILE", help="wire profile override (TOML)")
     parser.add_argument(
         "--part-id", type=int, default=1, metavar="N", help="part ID to measure (default 1)"
@@ -117,19 +128,53 @@ class _Cycle:
         return not self.failed
 
 
+# Which option gave each KRL parameter the demo passes, for messages.
+_OPTION_OF = {"RobotID": "--part-id", "Robot_Id": "--part-id", "Robot_ID": "--part-id",
+              "Piece_Name": "--name", "Piece_SN": "--sn", "Piece_Sn": "--sn"}  # fmt: skip
+
+
+def _check_calls(emulator: Emulator, part_id: int, name: str, sn: str) -> None:
+    """Check every argument the cycle will pass, before the emulator starts.
+
+    Raises:
+        InvalidArgument: naming the option (``--sn``), the value and the rule.
+    """
+    codec = WireCodec(emulator.profile)
+    customs = {f"Custom_int{n}": c for n, c in enumerate(CUSTOMS, 1)}
+    calls = [
+        ("MSR_Start_Measure",
+         {"RobotID": part_id, "Piece_Name": name, "Piece_SN": "", "Qc_Mode": 1, **customs}),
+        ("MSR_Set_Piece_Info", {"Robot_Id": part_id, "Piece_Sn": sn}),
+        ("MSR_View_Piece_Data", {"Robot_Id": part_id, "Piece_Sn": sn}),
+    ]  # fmt: skip
+    for routine, args in calls:
+        try:
+            codec.validate(routine, args)
+        except InvalidArgument as exc:
+            parameter = exc.parameter.rsplit(".", 1)[-1]
+            option = _OPTION_OF.get(parameter, parameter)
+            rule = f"{exc.rule} ({routine} {parameter})"
+            raise InvalidArgument(option, exc.value, rule) from None
+
+
 def _cycle(emulator: Emulator, args: argparse.Namespace) -> int:
     cell = emulator.cell
     part = cell.parts.get(args.part_id)
     if part is None:
-        print(
-            f"mmkuka demo: part ID {args.part_id} is not in the cell "
-            f"(parts: {sorted(cell.parts) or 'none'})"
+        return fail(
+            "demo",
+            f"--part-id {args.part_id}: not a part of the cell {cell.source} "
+            f"(parts: {sorted(cell.parts) or 'none'})",
         )
-        return 2
     projects = [p for p in cell.projects if part.in_project(p)]
     project = cell.active_project if cell.active_project in projects else projects[0]
     name = args.name or part.name or DEMO_NAME
     features = sorted(part.features)
+    try:
+        _check_calls(emulator, part.part_id, name, args.sn)
+    except InvalidArgument as exc:
+        return fail("demo", exc)
+    emulator.start()
     print(
         f"mmkuka demo: emulator on {emulator.host}:{emulator.port} "
         f"(cell {cell.source}, profile {emulator.profile.source})"
@@ -227,16 +272,14 @@ def _run_calls(
 def run(args: argparse.Namespace) -> int:
     """Run the demo; returns 0 on success, 1 if a status was not a success, 2 on bad setup."""
     if args.max_rounds < 1:
-        print("mmkuka demo: --max-rounds must be >= 1")
-        return 2
+        return fail("demo", f"--max-rounds {args.max_rounds}: must be >= 1")
     try:
         emulator = Emulator(args.cell, profile=args.profile, log=args.log)
     except (ConfigError, ValueError) as exc:
-        print(f"mmkuka demo: {exc}")
-        return 2
+        return fail("demo", exc)
     try:
-        with emulator:
-            return _cycle(emulator, args)
-    except ConfigError as exc:  # the bundled XML, should the installation be broken
-        print(f"mmkuka demo: {exc}")
-        return 2
+        return _cycle(emulator, args)
+    except (ConfigError, OSError) as exc:  # cannot bind or log; the bundled XML broken
+        return fail("demo", exc)
+    finally:
+        emulator.stop()

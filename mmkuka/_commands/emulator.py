@@ -2,29 +2,29 @@
 
 Prints ``mmkuka emulator listening on HOST:PORT`` (flushed, so a script can read the
 port when ``--port 0`` picks one), serves, and exits 0 after SIGINT or SIGTERM. Use
-``mmkuka -v emulator`` to see every exchange logged on stderr.
+``mmkuka emulator -v`` to see every exchange logged on stderr.
 
-Binds 127.0.0.1 unless ``--host`` names another address; then it prints a warning on
-stderr before serving (the interface has no authentication). ``--history FILE`` keeps
-the finished parts across restarts (see :mod:`mmkuka.emulator._history`).
+Listens on 127.0.0.1:4000 by default: where the other commands (``send``,
+``calibrate``) connect when no ``--xml``/``--host`` names a server, and the port of the
+bundled ``XML_Kuka_MSR.xml``. Another ``--host`` exposes the server (it has no
+authentication): the emulator then warns on stderr before serving. ``--history FILE``
+keeps the finished parts across restarts.
 """
 
 from __future__ import annotations
 
 import argparse
 import signal
-import sys
 import threading
 from types import FrameType
 from typing import Any
 
+from mmkuka._commands._common import DEFAULT_HOST, DEFAULT_PORT, fail, plain
 from mmkuka._errors import ConfigError
-from mmkuka.emulator._server import Emulator, is_loopback
+from mmkuka.emulator._cell import bundled_cell_names
+from mmkuka.emulator._server import Emulator
 
 __all__ = ["register", "run"]
-
-DEFAULT_PORT = 4000
-"""The port of the bundled ``XML_Kuka_MSR.xml``: a KRL script only needs the host changed."""
 
 
 def register(subparsers: Any) -> None:
@@ -32,13 +32,12 @@ def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "emulator",
         help="run the Mech-Metrics emulator (a server) until Ctrl-C",
-        description="Serve the Mech-Metrics KUKA interface on TCP until interrupted. "
-        "Binds to loopback unless --host says otherwise.",
+        description=plain((__doc__ or "").split("\n\n", 1)[-1]),
     )
     parser.add_argument(
         "--host",
-        default="127.0.0.1",
-        help="address to bind (default 127.0.0.1; other addresses expose an "
+        default=DEFAULT_HOST,
+        help=f"address to bind (default {DEFAULT_HOST}; other addresses expose an "
         "unauthenticated server)",
     )
     parser.add_argument(
@@ -49,8 +48,9 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--cell",
-        metavar="FILE",
-        help="cell file (TOML, see examples/cell.toml); default: built-in cell",
+        metavar="NAME|FILE",
+        help=f"a bundled cell ({', '.join(bundled_cell_names())}; 'example' documents "
+        "every key) or a TOML cell file (default: built-in)",
     )
     parser.add_argument("--profile", metavar="FILE", help="wire profile override (TOML)")
     parser.add_argument(
@@ -95,8 +95,7 @@ def run(args: argparse.Namespace) -> int:
             history_file=args.history,
         )
     except (ConfigError, ValueError) as exc:
-        print(f"mmkuka emulator: {exc}", file=sys.stderr)
-        return 2
+        return fail("emulator", exc)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -111,18 +110,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             emulator.start()
         except (OSError, ConfigError) as exc:
-            print(
-                f"mmkuka emulator: cannot start on {args.host}:{args.port}: {exc}", file=sys.stderr
-            )
-            return 2
+            return fail("emulator", f"cannot start on {args.host}:{args.port}: {exc}")
         try:
-            if not is_loopback(emulator.host):
-                print(
-                    f"mmkuka emulator: WARNING: {emulator.host} is not a loopback address; "
-                    "anyone who can reach it can drive this unauthenticated server",
-                    file=sys.stderr,
-                    flush=True,
-                )
+            # A non-loopback address was warned about by the emulator itself (logged).
             host = f"[{emulator.host}]" if ":" in emulator.host else emulator.host  # IPv6
             print(f"mmkuka emulator listening on {host}:{emulator.port}", flush=True)
             print(

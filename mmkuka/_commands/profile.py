@@ -47,7 +47,7 @@ def register(subparsers: Any) -> None:
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    actions = parser.add_subparsers(dest="profile_action", metavar="ACTION", required=True)
+    actions = parser.add_subparsers(dest="profile_action", metavar="ACTION")
     show = actions.add_parser("show", help="print the active wire profile as TOML")
     show.add_argument("--profile", metavar="FILE", help="profile override (default: built in)")
     show.set_defaults(func=run)

@@ -4,7 +4,10 @@ The point is to probe a real server, so lines go out exactly as given (only a li
 with CR, LF or NUL inside is refused: it would be two lines, or garbage, on the wire),
 followed by the request terminator. Each reply is printed raw and then decoded with
 the wire profile: routine, status and its description, outputs by name. A reply the
-profile cannot decode is printed raw and flagged, never a crash.
+profile cannot decode is printed raw and flagged, never a crash. The server is found
+by the rule every command shares: 127.0.0.1:4000 (an emulator on this machine) unless
+``--xml`` or ``--host``/``--port`` name another; a server off this machine is announced
+on stderr before the first line is sent.
 """
 
 from __future__ import annotations
@@ -16,14 +19,11 @@ import time
 from collections.abc import Iterable, Iterator
 from typing import Any
 
-import attrs
-
 from mmkuka._client import check_seconds
-from mmkuka._config import EkiConfig, load_config
+from mmkuka._commands._common import add_server_options, announce, fail, plain, resolve_server
 from mmkuka._errors import CommunicationError, ConfigError, InvalidArgument, MmkukaError
 from mmkuka._trace import ClientTracer, client_tracer, decode_record, show_bytes, tee_observer
 from mmkuka._transport import Channel, Transport
-from mmkuka.protocol._framing import DEFAULT_EOS
 from mmkuka.protocol.codec import WireCodec
 from mmkuka.protocol.profile import WireProfile, load_profile
 
@@ -34,8 +34,6 @@ EXIT_ERROR_STATUS = 1
 EXIT_FAILED = 2
 
 TERMINATORS = {"crlf": b"\r\n", "cr": b"\r", "lf": b"\n"}
-DEFAULT_TIMEOUT_S = 5.0
-DEFAULT_CONNECT_TIMEOUT_S = 2.0
 
 _EPILOG = """\
 lines:
@@ -55,8 +53,9 @@ exit status:
      configuration or line error
 
 examples:
-  mmkuka send --host 127.0.0.1 --port 7000 800,1,1 803,1
-  mmkuka send --xml XML_Kuka_MSR.xml --persistent - < lines.txt
+  mmkuka send 800,1,1 803,1                        # mmkuka emulator on this machine
+  mmkuka send --host 127.0.0.1 --port 7000 800,1,1
+  mmkuka send --xml XML_Kuka_MSR --persistent - < lines.txt   # the XML's server
 """
 
 
@@ -65,16 +64,12 @@ def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "send",
         help="send raw command lines to a server and decode each reply",
-        description=(__doc__ or "").replace("``", ""),
+        description=plain(__doc__ or ""),
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("lines", nargs="+", metavar="LINE", help="request lines, or - for stdin")
-    parser.add_argument(
-        "--xml", metavar="FILE", help="EthernetKRL XML: server <IP>/<PORT>, timeouts and EOS"
-    )
-    parser.add_argument("--host", help="server address (overrides the XML; default 127.0.0.1)")
-    parser.add_argument("--port", type=int, help="server port (overrides the XML)")
+    add_server_options(parser)
     parser.add_argument(
         "--persistent", action="store_true", help="send every line on one connection"
     )
@@ -82,8 +77,8 @@ def register(subparsers: Any) -> None:
         "--timeout",
         type=float,
         metavar="SECONDS",
-        help="deadline per line for connect + reply (default: the XML's Receive timeout, "
-        f"else {DEFAULT_TIMEOUT_S:g})",
+        help="deadline per line for connect + reply (default: the XML's Receive timeout; "
+        "5 in the bundled XML)",
     )
     parser.add_argument(
         "--terminator",
@@ -95,38 +90,6 @@ def register(subparsers: Any) -> None:
         "--trace", metavar="FILE", help="also append the exchange to this JSON Lines trace"
     )
     parser.set_defaults(func=run)
-
-
-@attrs.frozen
-class _Server:
-    host: str
-    port: int
-    eos: tuple[bytes, ...]
-    buffer_limit: int
-    connect_timeout_s: float
-    receive_timeout_s: float | None
-
-
-def _server(args: argparse.Namespace) -> _Server:
-    """Where to send, from ``--xml`` and/or ``--host``/``--port``.
-
-    Raises:
-        ConfigError: the XML is unusable, or no server was named.
-    """
-    if args.xml is not None:
-        config: EkiConfig = load_config(args.xml)
-        if args.host is not None or args.port is not None:
-            config = config.with_server(args.host, args.port)
-        return _Server(
-            config.ip, config.port, tuple(config.eos), config.buffsize_limit,
-            config.connect_timeout_s, config.receive_timeout_s,
-        )  # fmt: skip
-    if args.port is None:
-        raise ConfigError("name the server: --xml FILE, or --port PORT (and --host HOST)")
-    if not 0 < args.port <= 65535:
-        raise ConfigError(f"--port {args.port} must be 1..65535")
-    host = args.host or "127.0.0.1"
-    return _Server(host, args.port, DEFAULT_EOS, 65534, DEFAULT_CONNECT_TIMEOUT_S, None)
 
 
 def refusal(line: bytes) -> str | None:
@@ -220,33 +183,28 @@ def run(args: argparse.Namespace) -> int:
     """Run ``mmkuka send``; returns the exit status (see the epilog)."""
     try:
         profile: WireProfile = load_profile(args.profile)
-        server = _server(args)
-    except (ConfigError, OSError) as exc:
-        print(f"mmkuka send: {exc}", file=sys.stderr)
-        return EXIT_FAILED
-    timeout = args.timeout if args.timeout is not None else server.receive_timeout_s
-    timeout = DEFAULT_TIMEOUT_S if timeout is None else timeout
-    try:
-        timeout = check_seconds("--timeout", timeout)
-    except InvalidArgument as exc:
-        print(f"mmkuka send: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+        target = resolve_server(args)
+        timeout = check_seconds(
+            "--timeout",
+            args.timeout if args.timeout is not None else target.config.receive_timeout_s,
+        )
+    except (ConfigError, InvalidArgument, OSError) as exc:
+        return fail("send", exc, EXIT_FAILED)
+    server = target.config
     terminator = TERMINATORS[args.terminator] if args.terminator else profile.request_terminator
 
     lines: Iterable[bytes]
     if args.lines == ["-"]:
         lines = _stdin_lines(sys.stdin.buffer)
     elif "-" in args.lines:
-        print("mmkuka send: '-' (standard input) must be the only LINE", file=sys.stderr)
-        return EXIT_FAILED
+        return fail("send", "'-' (standard input) must be the only LINE", EXIT_FAILED)
     else:
         lines = [os.fsencode(text) for text in args.lines]
         # Refuse the whole batch before anything is sent: no half-run batches.
         for number, line in enumerate(lines, 1):
             why = refusal(line)
             if why is not None:
-                print(f"mmkuka send: line {number} {line!r} refused: {why}", file=sys.stderr)
-                return EXIT_FAILED
+                return fail("send", f"line {number} {line!r} refused: {why}", EXIT_FAILED)
 
     received = bytearray()
 
@@ -258,13 +216,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.trace:
             tracer = client_tracer(args.trace, profile=profile, eos=server.eos,
-                                   limit=server.buffer_limit)  # fmt: skip
+                                   limit=server.buffsize_limit)  # fmt: skip
     except OSError as exc:
-        print(f"mmkuka send: cannot open trace {args.trace}: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+        return fail("send", f"cannot open trace {args.trace}: {exc}", EXIT_FAILED)
+    announce("send", target)
     transport = Transport(
-        server.host, server.port, connect_timeout=min(server.connect_timeout_s, timeout),
-        eos=server.eos, buffer_limit=server.buffer_limit, observer=tee_observer(capture, tracer),
+        server.ip, server.port, connect_timeout=min(server.connect_timeout_s, timeout),
+        eos=server.eos, buffer_limit=server.buffsize_limit,
+        observer=tee_observer(capture, tracer),
     )  # fmt: skip
     codec = WireCodec(profile)
     session = _Session(transport, args.persistent)
@@ -302,6 +261,5 @@ def run(args: argparse.Namespace) -> int:
         if tracer is not None:
             tracer.finish()
     if count == 0 and worst == EXIT_OK:
-        print("mmkuka send: no lines to send", file=sys.stderr)
-        return EXIT_FAILED
+        return fail("send", "no lines to send", EXIT_FAILED)
     return worst

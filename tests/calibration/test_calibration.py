@@ -34,6 +34,7 @@ from mmkuka._calibration import (
     SimulatedRobot,
     Workspace,
 )
+from mmkuka._cli import main as cli_main
 from mmkuka._client import Client
 from mmkuka._commands import calibrate as calibrate_cmd
 from mmkuka._config import bundled_config_path, load_config
@@ -592,15 +593,25 @@ def test_cli_runs_a_calibration(
     assert driver.finished and driver.reported_poses == (P1.pose, P2.pose)
 
 
-def test_cli_reports_failures(capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_reports_failures_once(capsys: pytest.CaptureFixture[str]) -> None:
     with socket.create_server((HOST, 0)) as probe:
         port = probe.getsockname()[1]
     argv = ["calibrate", "--host", HOST, "--port", str(port), "--timeout", "0.3"]
-    assert _cli(argv) == 1
+    assert cli_main(argv) == 1
     captured = capsys.readouterr()
-    assert "TOP_Status = -99" in captured.out and "reason:" in captured.err
-    assert _cli([*argv, "--wait", "-1"]) == 2
-    assert "Wait_time" in capsys.readouterr().err
+    assert "TOP_Status = -99" in captured.out
+    # The reason once, from the command; not a second time as a log warning.
+    assert captured.err == (
+        f"reason: connect to 127.0.0.1:{port} failed: [Errno 111] Connection refused\n"
+    )
+    # Refused before anything is printed or sent.
+    assert cli_main([*argv, "--wait", "-1"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err == (
+        "mmkuka calibrate: --wait=-1.0 is invalid: must be seconds, a number with "
+        "0 <= value <= 3600\n"
+    )
 
 
 def test_a_robot_returning_plain_tuples_is_refused_clearly(

@@ -98,12 +98,35 @@ def test_demo_ng_part_is_still_a_successful_run(
 
 def test_demo_setup_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["demo", "--part-id", "42"]) == 2
-    assert "part ID 42 is not in the cell (parts: [1, 2])" in capsys.readouterr().out
+    assert capsys.readouterr().err == (
+        "mmkuka demo: --part-id 42: not a part of the cell built-in (parts: [1, 2])\n"
+    )
     bad = tmp_path / "bad.toml"
     bad.write_text("nonsense = 1\n", encoding="utf-8")
     assert main(["demo", "--cell", str(bad)]) == 2
-    assert "unknown key(s) ['nonsense']" in capsys.readouterr().out
+    assert "unknown key(s) ['nonsense']" in capsys.readouterr().err
     assert main(["demo", "--max-rounds", "0"]) == 2
+    assert capsys.readouterr().err == "mmkuka demo: --max-rounds 0: must be >= 1\n"
+
+
+@pytest.mark.parametrize(
+    ("argv", "error"),
+    [
+        (["--sn", "bad sn"], "--sn='bad sn' is invalid: 1..30 ASCII letters or digits "
+                             "(MSR_Set_Piece_Info Piece_Sn)"),
+        (["--sn", ""], "--sn='' is invalid: 1..30 ASCII letters or digits "
+                       "(MSR_Set_Piece_Info Piece_Sn)"),
+        (["--name", "x y"], "--name='x y' is invalid: 1..20 ASCII letters or digits "
+                            "(MSR_Start_Measure Piece_Name)"),
+    ],
+)  # fmt: skip
+def test_bad_arguments_are_refused_before_the_first_byte(
+    capsys: pytest.CaptureFixture[str], argv: list[str], error: str
+) -> None:
+    assert main(["demo", *argv]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""  # no emulator started, no call printed, nothing sent
+    assert captured.err == f"mmkuka demo: {error}\n"
 
 
 def test_demo_as_a_command_from_another_directory(tmp_path: Path) -> None:

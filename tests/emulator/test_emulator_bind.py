@@ -155,8 +155,14 @@ def test_cli_default_binds_127_0_0_1_only_without_a_warning() -> None:
 def test_cli_host_0_0_0_0_binds_every_interface_and_warns() -> None:
     host, _, _, err = run_cli("--host", "0.0.0.0")
     assert host == "0.0.0.0"
-    assert "mmkuka emulator: WARNING: 0.0.0.0 is not a loopback address" in err
-    assert "unauthenticated" in err
+    # Once: the emulator's own warning, shown by the command line (not a second copy).
+    warnings = [line for line in err.splitlines() if "WARNING" in line]
+    assert len(warnings) == 1, err
+    assert warnings[0].startswith("mmkuka emulator: WARNING: emulator listening on 0.0.0.0:")
+    assert warnings[0].endswith(
+        "which is not a loopback address: anyone who can reach it can drive it "
+        "(it has no authentication)"
+    )
 
 
 def test_cli_empty_host_exits_2() -> None:

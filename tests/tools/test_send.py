@@ -229,8 +229,10 @@ def test_trace_option_records_the_exchange(
 
 
 def test_usage_errors_exit_2(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    assert main(["send", "800,1,1"]) == 2
-    assert "--xml FILE, or --port PORT" in capsys.readouterr().err
+    assert main(["send", "--port", "70000", "800,1,1"]) == 2
+    assert capsys.readouterr().err == "mmkuka send: --port 70000: must be a port number 1..65534\n"
+    assert main(["send", "--host", "a b", "800,1,1"]) == 2
+    assert capsys.readouterr().err.startswith("mmkuka send: --host: 'a b' is not an IP address")
     assert main(["send", "--port", "1", "800,1,1", "-"]) == 2
     assert main(["send", "--port", "1", "--timeout", "0", "800,1,1"]) == 2
     bad = tmp_path / "bad.toml"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-import mmkuka._commands.emulator
+import mmkuka._commands._common
 import mmkuka._commands.proxy
 import mmkuka._proxy
 import mmkuka.emulator._server
@@ -37,5 +37,5 @@ def test_not_loopback(host: str) -> None:
 
 def test_every_user_shares_the_one_implementation() -> None:
     for module in (mmkuka._proxy, mmkuka.emulator._server, mmkuka._commands.proxy,
-                   mmkuka._commands.emulator):  # fmt: skip
+                   mmkuka._commands._common):  # fmt: skip
         assert module.is_loopback is is_loopback, module
