@@ -148,6 +148,26 @@ def show(session: KrlSession, MSR_Status: int, **outs: object) -> None:
         for name, v in outs.items()
     )
     print(f"{'':<23}{text}MSR_Status = {MSR_Status} ({describe(MSR_Status)})")
+    reason = failure_reason(session, MSR_Status)
+    if reason is not None:
+        print(f"{'':<23}{reason}")
+
+
+def failure_reason(session: KrlSession, MSR_Status: int) -> str | None:
+    """Why a routine gave -99, as the robot cannot see it; ``None`` for any other status.
+
+    -99 says only "the exchange failed"; the session keeps the reason in
+    ``last_error`` (a :class:`~mmkuka.CommunicationError`: refused, timed out, closed,
+    a protocol error ...). Every example prints it beside the -99.
+
+    Args:
+        session: The session the call went through.
+        MSR_Status: The status the call returned.
+    """
+    if MSR_Status != -99 or session.last_error is None:
+        return None
+    error = session.last_error
+    return f"last_error = {type(error).__name__}: {error}"
 
 
 def halt_unless(MSR_Status: int, success: int) -> None:

@@ -97,9 +97,8 @@ def free_port() -> int:
 
 
 def show_error(session: KrlSession) -> None:
-    """What a -99 leaves behind: ``last_error`` says why (the robot only sees -99)."""
+    """What kind of error a -99 left behind (``show`` has printed ``last_error`` itself)."""
     error = session.last_error
-    print(f"{'':<23}last_error = {type(error).__name__}: {error}")
     print(
         f"{'':<23}(a ConnectionError: {isinstance(error, ConnectionError)}, "
         f"a TimeoutError: {isinstance(error, TimeoutError)})"

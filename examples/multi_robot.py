@@ -27,9 +27,9 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
-from _common import example_parser, parse_args, server_from_args
+from _common import example_parser, failure_reason, parse_args, server_from_args
 
-from mmkuka import MM_Init_Socket, describe
+from mmkuka import KrlSession, MM_Init_Socket, describe
 
 # One robot per part: (part ID, Piece_Name, Piece_SN, features in visiting order).
 ROBOTS = (
@@ -52,10 +52,16 @@ class Outcome(NamedTuple):
     seconds: float
 
 
-def say(part: int, text: str) -> None:
-    """One line per event, whole lines only (threads print at the same time)."""
+def say(part: int, text: str, session: KrlSession | None = None, MSR_Status: int = 0) -> None:
+    """One line per event, whole lines only (threads print at the same time).
+
+    With the call's ``session`` and ``MSR_Status``, a -99 also prints its reason.
+    """
+    reason = None if session is None else failure_reason(session, MSR_Status)
     with _print_lock:
         print(f"[robot {part}] {text}")
+        if reason is not None:
+            print(f"[robot {part}]     {reason}")
 
 
 def robot_program(
@@ -72,13 +78,20 @@ def robot_program(
             part,
             f"MSR_Start_Measure({part}, {name!r}, {sn!r}, 1) -> MSR_Continuous_Mode "
             f"{MSR_Continuous_Mode}, MSR_Status {MSR_Status}",
+            session,
+            MSR_Status,
         )
         if MSR_Status != 8100:
             return Outcome(part, name, sn, 0, [0, 0, 0], MSR_Status, time.monotonic() - start)
         for Index_Num in features:
             # (the robot drives to the feature's measuring pose here)
             MSR_Status = session.MSR_Measure_Feature(part, Index_Num)
-            say(part, f"MSR_Measure_Feature({part}, {Index_Num}) -> MSR_Status {MSR_Status}")
+            say(
+                part,
+                f"MSR_Measure_Feature({part}, {Index_Num}) -> MSR_Status {MSR_Status}",
+                session,
+                MSR_Status,
+            )
             if MSR_Status != 8101:
                 return Outcome(part, name, sn, 0, [0, 0, 0], MSR_Status, time.monotonic() - start)
         Judge, Failed_Count, MSR_Status = session.MSR_End_Measure(part)
@@ -86,6 +99,8 @@ def robot_program(
             part,
             f"MSR_End_Measure({part}) -> Judge {Judge}, "
             f"Failed_Count[1..3] {list(Failed_Count)}, MSR_Status {MSR_Status}",
+            session,
+            MSR_Status,
         )
         return Outcome(
             part, name, sn, Judge, list(Failed_Count), MSR_Status, time.monotonic() - start
@@ -109,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"MSR_SW_PROJ({ROBOTS[0][0]}, 1) -> MSR_Status {MSR_Status} "
                 f"({describe(MSR_Status)})"
             )
+            reason = failure_reason(cell, MSR_Status)
+            if reason is not None:
+                print(f"    {reason}")
             if MSR_Status != 8105:
                 return 1
 

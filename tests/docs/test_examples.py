@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import re
+import socket
 import subprocess
 import sys
 from collections.abc import Iterator, Sequence
@@ -315,6 +316,17 @@ def test_examples_against_a_running_server(server: Emulator) -> None:
     assert done.returncode == 0, done.stdout + done.stderr
     assert "TOP_Status = 7101" in done.stdout
     assert len(server.calibration.reported) == 12
+
+
+@pytest.mark.parametrize("script", ["single_part.py", "multi_robot.py"])
+def test_a_minus_99_prints_last_error(script: str) -> None:
+    with socket.socket() as holder:  # bound, never listening: every connect is refused
+        holder.bind(("127.0.0.1", 0))
+        port = holder.getsockname()[1]
+        done = run(script, "--port", str(port))
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "MSR_Status -99" in done.stdout or "MSR_Status = -99" in done.stdout
+    assert f"last_error = CommunicationError: connect to 127.0.0.1:{port} failed" in done.stdout
 
 
 # -- krl_side_by_side.md ---------------------------------------------------------------
