@@ -388,6 +388,7 @@ def test_garbled_reply_gives_minus_99(serve: Callable[[Handler], Loopback]) -> N
     assert isinstance(session.last_error, mmkuka.ProtocolError)
 
 
+@pytest.mark.slow
 def test_connect_refused_gives_minus_99() -> None:
     with socket.create_server((HOST, 0)) as probe:
         port = probe.getsockname()[1]  # closed again below: nothing listens there
@@ -416,6 +417,7 @@ def test_a_server_that_never_finishes_is_bounded_by_max_points(
     assert info.value.result.points == 2
 
 
+@pytest.mark.slow
 def test_a_silent_server_is_bounded_by_time_out(serve: Callable[[Handler], Loopback]) -> None:
     answers = iter([reply(P1)])
     server = serve(lambda line: next(answers, SILENT))  # answers once, then never again
@@ -430,6 +432,7 @@ def test_a_silent_server_is_bounded_by_time_out(serve: Callable[[Handler], Loopb
         client.calibrate(2, 1, 0, 0, robot=SimulatedRobot())
 
 
+@pytest.mark.slow
 def test_each_reply_has_its_own_time_out(serve: Callable[[Handler], Loopback]) -> None:
     # Six replies 0.1 s apart take longer than one Time_Out of 0.3 s in all: fine.
     pending = [reply(P1)] * 5 + [reply(END, done=1)]
@@ -454,6 +457,7 @@ def test_wait_time_is_honoured_with_a_fake_sleep(serve: Callable[[Handler], Loop
     assert waits == [2.0, 2.0]  # after each point, not after the end pose
 
 
+@pytest.mark.slow
 def test_wait_time_is_honoured_for_real(serve: Callable[[Handler], Loopback]) -> None:
     server = serve(scripted(reply(P1), reply(P2), reply(END, done=1)))
     with client_for(server.port) as client:
@@ -510,6 +514,7 @@ def test_progress_callback_and_info_logging(
         ((1, 1, 0, "0"), "Ext"),
     ],
 )
+@pytest.mark.slow
 def test_invalid_arguments_raise_before_connecting(
     serve: Callable[[Handler], Loopback], args: tuple[Any, ...], parameter: str
 ) -> None:
@@ -593,6 +598,7 @@ def test_cli_runs_a_calibration(
     assert driver.finished and driver.reported_poses == (P1.pose, P2.pose)
 
 
+@pytest.mark.slow
 def test_cli_reports_failures_once(capsys: pytest.CaptureFixture[str]) -> None:
     with socket.create_server((HOST, 0)) as probe:
         port = probe.getsockname()[1]

@@ -86,6 +86,7 @@ def running() -> Iterator[list[Running]]:
         item.stop()
 
 
+@pytest.mark.slow
 def test_serves_a_krl_cycle_and_stops_cleanly_on_sigint(
     running: list[Running], tmp_path: Path
 ) -> None:
@@ -116,6 +117,7 @@ def test_serves_a_krl_cycle_and_stops_cleanly_on_sigint(
         socket.create_connection(("127.0.0.1", port), timeout=2).close()
 
 
+@pytest.mark.slow
 def test_stops_cleanly_on_sigterm_with_a_client_connected(running: list[Running]) -> None:
     emulator = Running("--port", "0", "--idle-timeout", "60")
     running.append(emulator)
@@ -131,6 +133,7 @@ def test_stops_cleanly_on_sigterm_with_a_client_connected(running: list[Running]
         assert sock.recv(100) == b""  # the emulator closed our connection
 
 
+@pytest.mark.slow
 def test_sigint_with_clients_connected_prints_no_traceback(running: list[Running]) -> None:
     # Once a traceback: "Exception in callback StreamReaderProtocol...CancelledError".
     emulator = Running("--port", "0", "--idle-timeout", "60")
@@ -150,6 +153,7 @@ def test_sigint_with_clients_connected_prints_no_traceback(running: list[Running
     assert any(line.startswith("mmkuka emulator stopped") for line in emulator.rest())
 
 
+@pytest.mark.slow
 def test_bad_cell_file_exits_2_with_the_reason(tmp_path: Path) -> None:
     cell = tmp_path / "cell.toml"
     cell.write_text("[parts.0]\n", encoding="utf-8")
@@ -161,6 +165,7 @@ def test_bad_cell_file_exits_2_with_the_reason(tmp_path: Path) -> None:
     assert f"{cell}: [parts]: key '0' must be a part ID 1..99" in result.stderr
 
 
+@pytest.mark.slow
 def test_port_in_use_exits_2() -> None:
     with socket.create_server(("127.0.0.1", 0)) as taken:
         port = taken.getsockname()[1]

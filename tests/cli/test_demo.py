@@ -129,6 +129,7 @@ def test_bad_arguments_are_refused_before_the_first_byte(
     assert captured.err == f"mmkuka demo: {error}\n"
 
 
+@pytest.mark.slow
 def test_demo_as_a_command_from_another_directory(tmp_path: Path) -> None:
     # A decoy XML in the working directory must not matter: the demo uses the bundled one.
     (tmp_path / "XML_Kuka_MSR.xml").write_text("<broken", encoding="utf-8")

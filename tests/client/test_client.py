@@ -143,6 +143,7 @@ def test_request_returns_the_reply_whatever_its_status(
         assert exchange.elapsed_s >= 0
 
 
+@pytest.mark.slow
 def test_silent_server_raises_reply_timeout(make_server: MakeServer, config_for: ConfigFor) -> None:
     server = make_server([ReadLine(), Silence()])
     with Client(config_for(server.port), timeout=0.3) as client:
@@ -165,6 +166,7 @@ def test_wrong_echo_raises_protocol_error(make_server: MakeServer, config_for: C
         assert client.last_exchange.reply == b"801,8101"  # what arrived is kept
 
 
+@pytest.mark.slow
 def test_refused_and_early_close_raise_communication_error(
     make_server: MakeServer, config_for: ConfigFor
 ) -> None:

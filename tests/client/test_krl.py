@@ -197,6 +197,7 @@ def test_failed_count_is_indexed_like_the_krl_array() -> None:
 
 
 @pytest.mark.parametrize(("call", "line", "answer", "out"), SEED, ids=IDS)
+@pytest.mark.slow
 def test_every_reply_split_at_every_byte_position(
     call: Callable[[], object], line: bytes, answer: bytes, out: object, make_server: MakeServer
 ) -> None:
@@ -301,6 +302,7 @@ def test_communication_faults_give_minus_99(
     assert "-99" in warnings[-1].getMessage()
 
 
+@pytest.mark.slow
 def test_refused_gives_minus_99_within_the_deadline() -> None:
     server = ScriptedServer(listen_delay=3600)
     port = server.port
@@ -313,6 +315,7 @@ def test_refused_gives_minus_99_within_the_deadline() -> None:
     assert "refused" in str(session.last_error)
 
 
+@pytest.mark.slow
 def test_silent_server_gives_minus_99_within_the_deadline(make_server: MakeServer) -> None:
     server = make_server([ReadLine(), Silence()])
     session = init(server.port, time_out=0.5)

@@ -45,6 +45,7 @@ def test_transport_turns_an_unencodable_host_into_communication_error() -> None:
         transport.exchange(b"802,1,1\r\n", time.monotonic() + 0.5)
 
 
+@pytest.mark.slow
 def test_connect_timeout_zero_means_bounded_by_time_out_only(
     make_session: Callable[..., KrlSession],
 ) -> None:

@@ -33,6 +33,7 @@ ROWS = (
 
 
 @pytest.mark.skipif(not SCRIPT.is_file(), reason="benchmarks/ is not in this tree")
+@pytest.mark.slow
 def test_quick_benchmark_completes_and_prints_every_row(tmp_path: Path) -> None:
     figures = tmp_path / "figures.json"
     done = subprocess.run(

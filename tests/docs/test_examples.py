@@ -231,6 +231,7 @@ IN_PROCESS: list[tuple[str, tuple[str, ...], int, list[str]]] = [
     IN_PROCESS,
     ids=[f"{s}{' ' + ' '.join(a) if a else ''}" for s, a, _, _ in IN_PROCESS],
 )
+@pytest.mark.slow
 def test_example_in_process(
     script: str, args: tuple[str, ...], exit_status: int, expected: list[str]
 ) -> None:
@@ -259,6 +260,7 @@ def server() -> Iterator[Emulator]:
         yield emulator
 
 
+@pytest.mark.slow
 def test_examples_against_a_running_server(server: Emulator) -> None:
     """One server, the examples in turn (as a user would run them), via --host/--port."""
     where = ("--host", "127.0.0.1", "--port", str(server.port))
@@ -319,6 +321,7 @@ def test_examples_against_a_running_server(server: Emulator) -> None:
 
 
 @pytest.mark.parametrize("script", ["single_part.py", "multi_robot.py"])
+@pytest.mark.slow
 def test_a_minus_99_prints_last_error(script: str) -> None:
     with socket.socket() as holder:  # bound, never listening: every connect is refused
         holder.bind(("127.0.0.1", 0))

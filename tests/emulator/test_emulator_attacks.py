@@ -152,6 +152,7 @@ def after_attack(emulator: Emulator, baseline: tuple[int, int]) -> None:
 IDLE = 500
 
 
+@pytest.mark.slow
 def test_500_idle_connections_held_while_a_robot_is_served(no_leaks: None) -> None:
     # Each connection costs two fds here (client and emulator side, same process).
     with fd_room(2 * IDLE + 200), Emulator(host=HOST, idle_timeout=60) as emulator:
@@ -170,6 +171,7 @@ def test_500_idle_connections_held_while_a_robot_is_served(no_leaks: None) -> No
         after_attack(emulator, baseline)
 
 
+@pytest.mark.slow
 def test_500_idle_connections_are_dropped_at_the_idle_timeout(no_leaks: None) -> None:
     with fd_room(2 * IDLE + 200), Emulator(host=HOST, idle_timeout=2.0) as emulator:
         baseline = counts()
@@ -241,6 +243,7 @@ def test_10_mib_lines_are_cut_at_the_buffer_limit(
 # -- slowloris -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_slowloris_tricklers_are_dropped_at_the_idle_timeout(no_leaks: None) -> None:
     idle_timeout = 2.0
     dropped_after: list[float] = []
@@ -303,6 +306,7 @@ CRAFTED = [
 ]
 
 
+@pytest.mark.slow
 def test_garbage_gets_refusals_and_changes_no_state(no_leaks: None) -> None:
     replies: list[bytes] = []
     lock = threading.Lock()
@@ -356,6 +360,7 @@ def test_garbage_gets_refusals_and_changes_no_state(no_leaks: None) -> None:
 # -- half-open and vanished connections -----------------------------------------------
 
 
+@pytest.mark.slow
 def test_half_open_reset_and_vanished_clients(no_leaks: None) -> None:
     idle_timeout = 2.0
     kept: list[socket.socket] = []  # client sockets left open on our side

@@ -145,6 +145,7 @@ def test_every_interface_when_asked_and_a_warning(caplog: pytest.LogCaptureFixtu
 
 
 @posix_only
+@pytest.mark.slow
 def test_cli_default_binds_127_0_0_1_only_without_a_warning() -> None:
     host, _, _, err = run_cli()
     assert host == HOST
@@ -152,6 +153,7 @@ def test_cli_default_binds_127_0_0_1_only_without_a_warning() -> None:
 
 
 @posix_only
+@pytest.mark.slow
 def test_cli_host_0_0_0_0_binds_every_interface_and_warns() -> None:
     host, _, _, err = run_cli("--host", "0.0.0.0")
     assert host == "0.0.0.0"

@@ -11,6 +11,8 @@ import socket
 import threading
 from typing import Any
 
+import pytest
+
 from mmkuka._client import Client
 from mmkuka._config import bundled_config_path
 from mmkuka._krl import KrlSession
@@ -108,6 +110,7 @@ def _run_part(port: int, p: int, barrier: threading.Barrier, results: dict[int, 
         results[p] = exc
 
 
+@pytest.mark.slow
 def test_99_part_ids_in_parallel_every_reply_exact() -> None:
     with Emulator(_cell(), host=HOST) as emulator:
         results: dict[int, Any] = {}

@@ -77,6 +77,7 @@ def open_task(emulator: Emulator) -> None:
 # -- each kind -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_no_reply_keeps_the_connection_silent_and_changes_nothing(emu: Emulator) -> None:
     emu.inject("MSR_Start_Measure", "no_reply", count=1)
     with socket.create_connection((HOST, emu.port), timeout=5) as sock:
@@ -93,6 +94,7 @@ def test_no_reply_keeps_the_connection_silent_and_changes_nothing(emu: Emulator)
                                                                           None, None)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_no_reply_gives_krl_minus_99_at_the_deadline(emu: Emulator) -> None:
     session = krl(emu, time_out=0.4)
     emu.inject("MSR_Measure_Feature", "no_reply")
@@ -103,6 +105,7 @@ def test_no_reply_gives_krl_minus_99_at_the_deadline(emu: Emulator) -> None:
     assert isinstance(session.last_error, mmkuka.ReplyTimeout)
 
 
+@pytest.mark.slow
 def test_no_reply_with_process_models_a_lost_reply(emu: Emulator) -> None:
     krl(emu, time_out=0.3)
     emu.inject("MSR_Start_Measure", "no_reply", count=1, process=True)
@@ -113,6 +116,7 @@ def test_no_reply_with_process_models_a_lost_reply(emu: Emulator) -> None:
     assert emu.history[0].aborted
 
 
+@pytest.mark.slow
 def test_delay_sends_the_real_reply_late(emu: Emulator) -> None:
     emu.inject("MSR_SW_PROJ", "delay", seconds=0.3)
     start = time.monotonic()
@@ -122,6 +126,7 @@ def test_delay_sends_the_real_reply_late(emu: Emulator) -> None:
     assert emu.exchanges[0].fault == "delay"
 
 
+@pytest.mark.slow
 def test_delay_past_time_out_is_minus_99_and_within_it_succeeds(emu: Emulator) -> None:
     krl(emu, time_out=0.2)
     emu.inject("MSR_SW_PROJ", "delay", seconds=1.0, count=1)
@@ -157,6 +162,7 @@ def test_partial_cuts_the_record_and_closes(emu: Emulator) -> None:
     assert isinstance(session.last_error, mmkuka.ProtocolError)
 
 
+@pytest.mark.slow
 def test_split_sends_the_reply_in_pieces(emu: Emulator) -> None:
     emu.inject("MSR_Measure_Feature", "split", chunk=2, pause=0.05)
     open_task(emu)
@@ -385,6 +391,7 @@ def test_log_appends_across_runs(tmp_path: Path) -> None:
     assert sum(1 for r in read_trace(path) if r["dir"] == "request") == 2
 
 
+@pytest.mark.slow
 def test_cell_delay_and_fault_delay_add_up() -> None:
     data = {"delays": {"MSR_SW_PROJ": 0.15}}
     with Emulator(cell_from_mapping(data), host=HOST) as emulator:

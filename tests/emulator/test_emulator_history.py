@@ -141,6 +141,7 @@ STEPS = [line.split(b",")[0].decode() + f"#{i}" for i, (line, _) in enumerate(CY
 
 @pytest.mark.parametrize("how", ["close", "reset", "half"])
 @pytest.mark.parametrize("step", range(len(CYCLE)), ids=STEPS)
+@pytest.mark.slow
 def test_disconnect_right_after_sending_loses_nothing(
     step: int, how: str, reference: PartRecord
 ) -> None:
@@ -170,6 +171,7 @@ def closes(trace: Path) -> int:
 
 @pytest.mark.parametrize("how", ["close", "reset"])
 @pytest.mark.parametrize("step", range(len(CYCLE)), ids=STEPS)
+@pytest.mark.slow
 def test_disconnect_in_the_middle_of_a_line_changes_nothing(
     step: int, how: str, reference: PartRecord, tmp_path: Path
 ) -> None:
@@ -188,6 +190,7 @@ def test_disconnect_in_the_middle_of_a_line_changes_nothing(
 
 
 @pytest.mark.parametrize("how", ["close", "reset"])
+@pytest.mark.slow
 def test_pipelined_cycle_cut_off_while_the_emulator_is_busy_is_executed_whole(
     how: str, reference: PartRecord
 ) -> None:
@@ -248,6 +251,7 @@ def _lines(p: int) -> list[bytes]:
     ]
 
 
+@pytest.mark.slow
 def test_99_concurrent_parts_with_random_deviations_never_mix() -> None:
     cell = _random_cell()
     # What each part must come out as: the same requests, one part after the other,
@@ -593,6 +597,7 @@ def running() -> Iterator[list[Running]]:
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+@pytest.mark.slow
 def test_kill_9_mid_stream_leaves_whole_records_and_every_acknowledged_part(
     tmp_path: Path, running: list[Running], caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 USER_SUITE = """
@@ -75,6 +77,7 @@ def _plugin_args() -> list[str]:
     return [] if installed else ["-p", "mmkuka._pytest_plugin"]
 
 
+@pytest.mark.slow
 def test_plugin_fixtures_and_marker_in_a_user_suite(tmp_path: Path) -> None:
     (tmp_path / "test_user.py").write_text(USER_SUITE, encoding="utf-8")
     (tmp_path / "profile.toml").write_text(

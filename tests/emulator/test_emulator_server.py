@@ -149,6 +149,7 @@ def test_default_buffer_limit_is_64_kib(emu: Emulator) -> None:
     assert emu.buffer_limit == 65536
 
 
+@pytest.mark.slow
 def test_idle_connection_is_closed_after_the_idle_timeout() -> None:
     with Emulator(host=HOST, idle_timeout=0.3) as emulator:
         with socket.create_connection((HOST, emulator.port), timeout=5) as sock:
@@ -196,6 +197,7 @@ def test_exchanges_and_history_are_bounded() -> None:
 # -- hostile and slow clients ----------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_slow_and_hostile_clients_do_not_block_others(emu: Emulator) -> None:
     port = emu.port
     emu.inject("MSR_SW_PROJ", "no_reply", part=9)
@@ -272,6 +274,7 @@ def test_state_is_shared_across_concurrent_connections(emu: Emulator) -> None:
     assert emu.history[0].features == (1,)
 
 
+@pytest.mark.slow
 def test_delays_from_the_cell_delay_that_routine_only() -> None:
     data = {"delays": {"MSR_End_Measure": 0.3}, "parts": {"1": {}}}
     with Emulator(cell_from_mapping(data), host=HOST) as emulator:

@@ -19,6 +19,7 @@ import re
 import string
 from collections.abc import Mapping
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -35,6 +36,9 @@ from mmkuka.protocol import (
     profile_from_mapping,
 )
 from mmkuka.protocol._fields import Field, FieldValue, FloatField, IntField, StrField
+
+# Hundreds of examples per property: part of the full run, not of the quick loop.
+pytestmark = pytest.mark.slow
 
 PADDING = b" \t\r\n\x00"
 ROUTINES = sorted(COMMANDS)

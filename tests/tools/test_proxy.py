@@ -135,6 +135,7 @@ ROBOT_PIECES = [b"80", b"2,1,", b"1\r", b"803,1\r\n", b"800,1", b",1\n"]
 SERVER_PIECES = [b"802,81", b"01\r", b"803,8102,1,0,0,0\r", b"\n800,8105", b"\n"]
 
 
+@pytest.mark.slow
 def test_bytes_identical_with_split_and_cr_only_records(tmp_path: Path) -> None:
     received: list[bytes] = []
 
@@ -440,6 +441,7 @@ def test_cli_prints_one_readable_line_per_record(
     assert len(list(read_trace(tmp_path / "cli.jsonl"))) >= 4
 
 
+@pytest.mark.slow
 def test_cli_quiet_and_duration(line_server: Server, capsys: pytest.CaptureFixture[str]) -> None:
     args = proxy_args(to=f"127.0.0.1:{line_server.port}", quiet=True, duration=0.3)
     start = time.monotonic()
@@ -458,6 +460,7 @@ def test_cli_usage_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert serve(proxy_args(log=str(tmp_path / "no" / "such" / "dir.jsonl"))) == 2
 
 
+@pytest.mark.slow
 def test_proxy_as_a_real_subprocess(line_server: Server, tmp_path: Path) -> None:
     log = tmp_path / "sub.jsonl"
     env = {**os.environ, "PYTHONPATH": str(REPO)}

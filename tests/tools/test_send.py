@@ -96,6 +96,7 @@ def test_undecodable_reply_is_printed_raw_flagged_and_exits_2(
     assert "status 8005 ERROR" in out  # the batch goes on after a bad reply
 
 
+@pytest.mark.slow
 def test_no_reply_exits_2_within_the_timeout(
     silent: LineServer, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -107,6 +108,7 @@ def test_no_reply_exits_2_within_the_timeout(
     assert "! no reply: no complete reply" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_partial_reply_is_shown_then_reported_missing(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
@@ -119,6 +121,7 @@ def test_partial_reply_is_shown_then_reported_missing(
     assert "< 802,81\n" in out and "! no reply:" in out and "6 byte(s)" in out
 
 
+@pytest.mark.slow
 def test_connection_refused_exits_2_promptly(capsys: pytest.CaptureFixture[str]) -> None:
     holder = socket.socket()
     holder.bind(("127.0.0.1", 0))  # bound, never listening: connects are refused
@@ -200,6 +203,7 @@ def loopback_xml(tmp_path: Path, port: int, receive_ms: int = 5000) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_xml_names_the_server_and_the_default_timeout(
     server: LineServer, silent: LineServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -252,6 +256,7 @@ def test_help_states_the_exit_codes(capsys: pytest.CaptureFixture[str]) -> None:
     assert "2  some reply was missing or not decodable" in out
 
 
+@pytest.mark.slow
 def test_send_as_a_real_subprocess(server: LineServer) -> None:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     done = subprocess.run(
@@ -315,6 +320,7 @@ def test_emulator_error_status(emulator: Emulator, capsys: pytest.CaptureFixture
     assert "status 8002 ERROR: invalid parameter" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_emulator_no_reply_exits_2_within_the_timeout(
     emulator: Emulator, capsys: pytest.CaptureFixture[str]
 ) -> None:

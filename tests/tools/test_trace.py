@@ -264,6 +264,7 @@ def test_client_trace_records_its_exchange(tmp_path: Path, server: LineServer) -
     assert client.tracer.writer._stream.closed  # close() closed the file it opened
 
 
+@pytest.mark.slow
 def test_client_trace_persistent_and_failed_reply(tmp_path: Path) -> None:
     srv = LineServer(lambda line: b"802,81" if line.startswith(b"802") else answer(line))
     path = tmp_path / "p.jsonl"

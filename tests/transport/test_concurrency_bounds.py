@@ -42,6 +42,7 @@ def test_alive_flag_stays_on_while_a_persistent_connection_outlives_a_calibratio
     assert session.flags[20] is False  # closed with the session
 
 
+@pytest.mark.slow
 def test_a_call_queued_behind_a_slow_one_returns_at_its_own_deadline(
     emulator: Emulator,
 ) -> None:
@@ -119,6 +120,7 @@ def test_persistent_connection_reusable_past_descriptor_1023(emulator: Emulator)
         resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
 
 
+@pytest.mark.slow
 def test_a_routine_waiting_behind_a_calibration_gives_minus_99_at_its_time_out(
     emulator: Emulator,
 ) -> None:

@@ -133,6 +133,7 @@ def target(fault: Fault, make_server: MakeServer) -> Iterator[int]:
 
 
 @pytest.mark.parametrize("fault", FAULTS, ids=[f.name for f in FAULTS])
+@pytest.mark.slow
 def test_fault(fault: Fault, make_server: MakeServer, make_session: MakeSession) -> None:
     with target(fault, make_server) as port:
         session = make_session(port, time_out=TIME_OUT_S)
@@ -163,6 +164,7 @@ def test_split_at_each_single_position(make_server: MakeServer, make_session: Ma
         assert time.monotonic() - start <= TIME_OUT_S + MARGIN_S
 
 
+@pytest.mark.slow
 def test_connect_timeout_shorter_than_time_out(make_session: MakeSession) -> None:
     """The XML's TIMEOUT Connect bounds the connect when it ends before Time_Out."""
     with full_backlog() as port:
@@ -174,6 +176,7 @@ def test_connect_timeout_shorter_than_time_out(make_session: MakeSession) -> Non
     assert isinstance(session.last_error, ReplyTimeout)
 
 
+@pytest.mark.slow
 def test_every_routine_survives_every_fast_fault(
     make_server: MakeServer, make_session: MakeSession
 ) -> None:

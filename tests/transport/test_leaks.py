@@ -196,6 +196,7 @@ def leak_run(fast_calls: int, slow_each: int, time_out: float = 0.05) -> Figures
     return Figures(fast_calls, slow_each * len(SLOW_PATHS), before, after, seconds, dict(tally))
 
 
+@pytest.mark.slow
 def test_no_leaks_after_10000_calls(monkeypatch: pytest.MonkeyPatch) -> None:
     # pytest keeps every log record it captures; with 10,000 warnings that would be
     # pytest's memory, not ours. The records are still made, then dropped.

@@ -51,6 +51,7 @@ AFTER_SEND: list[tuple[str, list[Action]]] = [
 
 @pytest.mark.parametrize("persistent", [False, True], ids=["per-command", "persistent"])
 @pytest.mark.parametrize(("name", "script"), AFTER_SEND, ids=[a[0] for a in AFTER_SEND])
+@pytest.mark.slow
 def test_a_failed_request_is_not_resent(
     name: str,
     script: list[Action],
@@ -100,6 +101,7 @@ def test_persistent_connection_kept_when_healthy(
     assert server.received == b"".join(f"802,1,{i}\r\n".encode() for i in range(1, 51))
 
 
+@pytest.mark.slow
 def test_retries_until_the_server_comes_up_then_sends_once(
     make_server: MakeServer, make_session: MakeSession
 ) -> None:
@@ -111,6 +113,7 @@ def test_retries_until_the_server_comes_up_then_sends_once(
     assert server.received == b"801,1,P,S,0,0,0,0,0,0,0,0,0\r\n"
 
 
+@pytest.mark.slow
 def test_connect_retries_stop_at_the_deadline(
     make_server: MakeServer, make_session: MakeSession
 ) -> None:
@@ -127,6 +130,7 @@ def test_connect_retries_stop_at_the_deadline(
     assert server.connection_count == 0 and server.received == b""
 
 
+@pytest.mark.slow
 def test_connect_retries_honour_the_xml_connect_timeout(
     make_server: MakeServer, make_session: MakeSession
 ) -> None:
@@ -140,6 +144,7 @@ def test_connect_retries_honour_the_xml_connect_timeout(
     assert server.connection_count == 0
 
 
+@pytest.mark.slow
 def test_injected_sleep_bounds_the_retry_schedule() -> None:
     server = ScriptedServer(listen_delay=3600)  # bound, never listening: refuses
     port = server.port
@@ -162,6 +167,7 @@ def test_injected_sleep_bounds_the_retry_schedule() -> None:
     assert len(waits) < 20
 
 
+@pytest.mark.slow
 def test_two_routines_never_share_a_reply(
     make_server: MakeServer, make_session: MakeSession
 ) -> None:

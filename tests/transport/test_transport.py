@@ -182,6 +182,7 @@ def test_observer_sees_every_event_and_cannot_break_the_exchange(
     ]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_refused_is_a_communication_error_after_retrying_until_connect_timeout() -> None:
     port = refused_port()
     waits: list[float] = []
@@ -203,6 +204,7 @@ def test_refused_is_a_communication_error_after_retrying_until_connect_timeout()
     assert all(0 <= w <= ConnectPolicy().max_wait_s + ConnectPolicy().jitter_s for w in waits)
 
 
+@pytest.mark.slow
 def test_connect_retries_stop_at_the_call_deadline_even_with_a_fake_sleep() -> None:
     port = refused_port()
     transport = Transport(HOST, port, connect_timeout=60, sleep=lambda s: None)
@@ -212,6 +214,7 @@ def test_connect_retries_stop_at_the_call_deadline_even_with_a_fake_sleep() -> N
     assert time.monotonic() - start <= 0.3 + MARGIN_S
 
 
+@pytest.mark.slow
 def test_connect_retries_find_a_server_that_comes_up_late(make_server: MakeServer) -> None:
     server = make_server(reply(b"800,8105\r\n"), listen_delay=0.3)
     transport = Transport(HOST, server.port, connect_timeout=3)
@@ -222,6 +225,7 @@ def test_connect_retries_find_a_server_that_comes_up_late(make_server: MakeServe
     assert server.connection_count == 1 and server.lines == [b"800,1,1"]
 
 
+@pytest.mark.slow
 def test_connect_timeout_on_a_full_backlog() -> None:
     with full_backlog() as port:
         transport = Transport(HOST, port, connect_timeout=0.3)
@@ -233,6 +237,7 @@ def test_connect_timeout_on_a_full_backlog() -> None:
     assert 0.25 <= elapsed <= 0.3 + MARGIN_S
 
 
+@pytest.mark.slow
 def test_reply_deadline(make_server: MakeServer) -> None:
     server = make_server([ReadLine(), Silence()])
     transport = Transport(HOST, server.port)
@@ -264,6 +269,7 @@ def test_closed_channel_refuses_to_send(make_server: MakeServer) -> None:
         channel.receive(deadline())
 
 
+@pytest.mark.slow
 def test_refused_is_reported_as_refused_when_time_runs_out_between_attempts() -> None:
     # A sleep that overshoots (a loaded machine) starts the next attempt after the
     # deadline: the reason is still the refusal, not a connect timeout.
