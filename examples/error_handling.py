@@ -38,7 +38,7 @@ from mmkuka import (
 # program allows the longest measurement plus a margin (the seed uses 60 s).
 TIME_OUT = 2
 
-# What each code tells the robot program (protocol.md section 4), and what to do.
+# What each status code tells the robot program, and what to do.
 MEANING = {
     8002: "invalid parameter: a value out of range, a wrong field count or format. "
     "mmkuka refuses such arguments before sending, so from Python you meet 8002 only "

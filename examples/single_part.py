@@ -1,7 +1,7 @@
 """One part, single execution: Start -> Measure Feature x3 -> End, with the judgement.
 
 This is the documented single-execution sequence a KUKA program runs for each part
-(see krl_side_by_side.md for the KRL beside it)::
+(docs/krl-side-by-side.md shows the KRL beside it)::
 
     python examples/single_part.py                               # in-process emulator
     python examples/single_part.py --host 127.0.0.1 --port 4000  # a running server

@@ -1,7 +1,7 @@
 """Hand-eye calibration, robot side: poses, joints, the robot interface and the 701 loop.
 
 Mech-MSR's calibration tool hands out calibration points one by one over a single
-connection and the robot drives to each (protocol.md §5). This module holds:
+connection and the robot drives to each (the 701 loop). This module holds:
 
 * :class:`Pose` and :class:`Joints`: immutable, validated KUKA values with wire
   formatting (6 decimals, never ``-0.000000``);
@@ -159,7 +159,7 @@ class Pose(_Values):
     """A KUKA flange pose: X, Y, Z in mm; A, B, C Euler angles (Z, Y', X'') in degrees.
 
     Every value must be a finite number (ints are stored as floats). ``str(pose)``
-    is KRL-like, :meth:`wire` is the wire text (6 decimals, never ``-0.000000``).
+    is KRL-like, ``wire()`` gives the wire text (6 decimals, never ``-0.000000``).
 
     Raises:
         InvalidArgument: a value is not a finite number.
@@ -600,7 +600,7 @@ def run_calibration(
     progress: Callable[[CalibrationStep], None] | None = None,
     sleep: Callable[[float], None] | None = None,
 ) -> CalibrationResult:
-    """Run the 701 point loop of protocol.md §5 on one open ``channel``.
+    """Run the 701 calibration point loop on one open ``channel``.
 
     Sends state 0 with the robot's pose, joints and E1; then for each reply: check
     ``701`` and ``7101``, move to the returned pose (Pos_Jps 1) or joints (2) with LIN

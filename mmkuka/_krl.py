@@ -395,7 +395,7 @@ class KrlSession:
     ) -> int:
         """Run the hand-eye calibration point loop (701); returns TOP_Status.
 
-        One connection for the whole loop (protocol.md §5); each reply has
+        One connection for the whole loop; each reply has
         ``Time_Out`` seconds.
 
         Args:
@@ -407,7 +407,7 @@ class KrlSession:
             robot: the robot to drive; default the session's :attr:`robot`.
             progress: called after every move with a
                 :class:`~mmkuka._calibration.CalibrationStep`.
-            max_points: most points to drive to; default :attr:`calib_max_points`.
+            max_points: most points to drive to; default ``calib_max_points``.
 
         Returns:
             7101 when the calibration finished (the robot is at the end pose), the

@@ -1,4 +1,4 @@
-"""Status codes of the Mech-Metrics KUKA interface (protocol.md §4)."""
+"""Status codes of the Mech-Metrics KUKA interface."""
 
 from __future__ import annotations
 

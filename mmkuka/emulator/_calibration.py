@@ -5,7 +5,7 @@ every decoded 701 request (``driver.handle(request.args)``); it encodes the answ
 ``codec.encode_reply("MM_Calib", status, outputs)``. A 701 line that fails to decode
 (wrong field count, non-numeric field) is answered ``701,7001`` by the emulator itself.
 
-Driver rules (issue 4 §5, protocol.md §5):
+Driver rules (the calibration loop of the wire protocol):
 
 * state 0 (start / restart): forget any previous run, remember the reported pose as
   the start pose, reply 7101 with done 0 and the first point;

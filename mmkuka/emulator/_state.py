@@ -3,7 +3,7 @@
 State is kept per part ID, shared by every connection: the KUKA routines open a new
 connection for each command, so nothing may be tied to a connection.
 
-Rules (issue 3 §4; checked in this order, the first failing one answers):
+Rules (checked in this order, the first failing one answers):
 
 1. A request that does not decode (wrong field count, a field that breaks its rule,
    unknown command code) is answered ``<code>,8002`` before any state check — by the

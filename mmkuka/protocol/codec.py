@@ -97,7 +97,7 @@ class WireCodec:
     """Encoder/decoder for one wire profile.
 
     Args:
-        profile: the wire profile; the default is protocol.md §3.
+        profile: the wire profile; default :data:`~mmkuka.protocol.DEFAULT_PROFILE`.
     """
 
     def __init__(self, profile: WireProfile = DEFAULT_PROFILE) -> None:

@@ -229,7 +229,7 @@ def _default_profile() -> WireProfile:
 
 
 DEFAULT_PROFILE: WireProfile = _default_profile()
-"""The profile of protocol.md §3; what mmkuka speaks unless told otherwise."""
+"""The default wire profile: what mmkuka speaks unless told otherwise."""
 
 _TOP_KEYS = frozenset({"request_terminator", "reply_terminator", "commands"})
 _COMMAND_KEYS = frozenset({"code", "success", "request", "reply"})

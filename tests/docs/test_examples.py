@@ -2,7 +2,7 @@
 
 Every example is run as a user runs it (``python examples/NAME.py``, a subprocess),
 first with its own in-process emulator, then with ``--host 127.0.0.1 --port P``
-against an emulator this test starts. ``krl_side_by_side.md`` is checked against the
+against an emulator this test starts. ``docs/krl-side-by-side.md`` is checked against the
 library: its Python program is run and every request and reply line of its table
 must be what crossed the wire. Nothing connects anywhere but 127.0.0.1.
 """
@@ -25,7 +25,7 @@ from mmkuka.protocol import DEFAULT_PROFILE
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "examples"
 CELL = "teaching"  # the bundled cell the examples are written against
-SIDE_BY_SIDE = EXAMPLES / "krl_side_by_side.md"
+SIDE_BY_SIDE = ROOT / "docs" / "krl-side-by-side.md"
 TIMEOUT_S = 60
 
 
@@ -332,7 +332,7 @@ def test_a_minus_99_prints_last_error(script: str) -> None:
     assert f"last_error = CommunicationError: connect to 127.0.0.1:{port} failed" in done.stdout
 
 
-# -- krl_side_by_side.md ---------------------------------------------------------------
+# -- docs/krl-side-by-side.md ----------------------------------------------------------
 
 # The seed's KRL call examples: the document must show each one, exactly.
 SEED_CALLS = [
@@ -370,7 +370,7 @@ def _code(cell: str) -> str:
 def test_side_by_side_shows_every_seed_call() -> None:
     rows = _table_rows(SIDE_BY_SIDE.read_text(encoding="utf-8"))
     assert sorted(_code(r[0]) for r in rows) == sorted(SEED_CALLS)
-    program = re.search(r"```krl\n(.*?)```", SIDE_BY_SIDE.read_text(encoding="utf-8"), re.S)
+    program = re.search(r"```text\n(DEF .*?)```", SIDE_BY_SIDE.read_text(encoding="utf-8"), re.S)
     assert program is not None
     for call in SEED_CALLS:
         assert call in program.group(1), call
@@ -382,7 +382,7 @@ def test_side_by_side_wire_lines_are_what_the_library_sends(
     markdown = SIDE_BY_SIDE.read_text(encoding="utf-8")
     # The document's Python program, run as a user would, against this test's server.
     # Wait_time 2 -> 0: it is not on the wire, and 13 points x 2 s is too slow here.
-    code = re.search(r"```python\n(.*?)```", markdown, re.S)
+    code = re.search(r"```python norun\n(.*?)```", markdown, re.S)
     assert code is not None
     program = code.group(1)
     for old, new in [
