@@ -44,16 +44,17 @@ nitpicky = True
 myst_heading_anchors = 3
 myst_enable_extensions = ["deflist"]
 
-autodoc_member_order = "bysource"
+autodoc_member_order = "groupwise"  # functions, then classes, then exceptions
 autodoc_typehints = "description"
 autodoc_typehints_description_target = "documented_params"
-autodoc_default_options = {"members": True, "undoc-members": True, "show-inheritance": True}
-autodoc_class_signature = "separated"
+autodoc_default_options = {"members": True, "show-inheritance": True}
+autodoc_class_signature = "mixed"
 
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
-napoleon_use_ivar = True  # "Attributes:" as fields, not as objects of their own
+napoleon_use_ivar = True  # "Attributes:" as fields of their class, not objects of their own
 napoleon_use_rtype = False
+napoleon_attr_annotations = False  # the types are in the signatures; no private paths
 
 html_theme = "furo"
 html_title = f"mmkuka {release}"

@@ -1,8 +1,9 @@
 """mmkuka: a Python stand-in for a KUKA robot talking to Mech-Mind's measurement system.
 
-The KRL-named routines (``MM_Init_Socket``, ``MSR_Start_Measure`` ...) are re-exported
-here from :mod:`mmkuka._krl`; :class:`Client` is the Pythonic API; the emulator lives
-in :mod:`mmkuka.emulator`.
+The KRL-named routines (``MM_Init_Socket``, ``MSR_Start_Measure`` ...) and their
+results; :class:`Client`, the Pythonic API; the errors, the configuration and the
+calibration types. The emulator lives in :mod:`mmkuka.emulator`, the wire profile
+and codec in :mod:`mmkuka.protocol`.
 """
 
 import logging

@@ -321,7 +321,9 @@ class SimulatedRobot:
         workspace: limits that make a move fail, or None for none.
 
     Attributes:
-        pose, joints, e1: where the robot is now.
+        pose: the flange pose the robot is at now.
+        joints: its joints now.
+        e1: its external axis value.
         trajectory: every move, in order (:class:`Move`).
     """
 

@@ -24,6 +24,7 @@ References to private module paths
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 import re
 from typing import Any
@@ -52,13 +53,25 @@ def _lookup(target: str) -> tuple[str, list[str], Any] | None:
             obj: Any = importlib.import_module(module_name)
         except ImportError:
             continue
-        try:
-            for attribute in parts[cut:]:
+        path = parts[cut:]
+        for number, attribute in enumerate(path):
+            try:
                 obj = getattr(obj, attribute)
-        except AttributeError:
-            return None
-        return module_name, parts[cut:], obj
+            except AttributeError:
+                # An instance attribute exists only once __init__ ran: it counts when
+                # the class documents it in its "Attributes:" section.
+                last = number == len(path) - 1
+                if last and isinstance(obj, type) and _documents(obj, attribute):
+                    return module_name, path, None
+                return None
+        return module_name, path, obj
     return None
+
+
+def _documents(cls: type, attribute: str) -> bool:
+    doc = inspect.getdoc(cls) or ""
+    section = doc.split("Attributes:", 1)[1] if "Attributes:" in doc else ""
+    return re.search(rf"^\s+{re.escape(attribute)}( \(.*\))?:", section, re.M) is not None
 
 
 def public_name(target: str) -> str | None:
@@ -196,9 +209,18 @@ def check_public_surface(app: Sphinx, env: BuildEnvironment) -> None:
                 )
 
 
+def drop_object_base(
+    app: Sphinx, name: str, obj: object, options: dict[str, Any], bases: list[type]
+) -> None:
+    """``autodoc-process-bases``: "Bases: object" tells a reader nothing."""
+    if bases == [object]:
+        bases.clear()
+
+
 def setup(app: Sphinx) -> dict[str, Any]:
     app.connect("missing-reference", resolve_private)
     app.connect("build-finished", report_unlinked)
     app.connect("env-check-consistency", check_public_surface)
+    app.connect("autodoc-process-bases", drop_object_base)
     app.add_directive("mmkuka-help", MmkukaHelp)
     return {"parallel_read_safe": True, "parallel_write_safe": True}

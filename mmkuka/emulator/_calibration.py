@@ -86,7 +86,9 @@ class ReportedPose:
     Attributes:
         index: the point's index in :attr:`CalibrationSettings.points` (0-based).
         target: the point that was handed out.
-        pose, joints, e1: the robot's pose, joints and E1 in its state-1 request.
+        pose: the robot's pose in its state-1 request.
+        joints: its joints in that request.
+        e1: its E1 in that request.
     """
 
     index: int
@@ -146,7 +148,8 @@ def sphere_cap_points(
     kinematics). Values are rounded to 3 decimals.
 
     Args:
-        nominal_pose, nominal_joints: the centre of the cap.
+        nominal_pose: the centre of the cap (flange pose).
+        nominal_joints: the joints at the centre of the cap.
         count: number of points, >= 1.
         radius: distance from the board, mm, > 0.
         tilt: largest angle from the vertical, degrees, 0 <= tilt < 90.

@@ -97,8 +97,10 @@ class Item:
     Attributes:
         name: unique within the feature.
         nominal: the nominal value.
-        tol1, tol2, tol3: tolerance bands (``0 < tol1 < tol2 < tol3``); the item is
+        tol1: the first tolerance band (``0 < tol1 < tol2 < tol3``); the item is
             *beyond tolerance n* when ``abs(value - nominal) > tol_n``.
+        tol2: the second tolerance band.
+        tol3: the third tolerance band.
         deviation: the fixed deviation from nominal (used when ``random`` is None).
         random: a seeded random deviation instead of the fixed one.
     """

@@ -100,7 +100,9 @@ class ItemResult:
     Attributes:
         feature: the Index_Num it belongs to.
         name: the item name.
-        nominal, value, deviation: ``value = nominal + deviation``.
+        nominal: the nominal value.
+        value: the measured value, ``nominal + deviation``.
+        deviation: how far the value is from the nominal one.
         tolerances: ``(tol1, tol2, tol3)``.
         beyond: how many bands the item is beyond (0..3): 1 means beyond tol1 only.
     """
@@ -120,11 +122,14 @@ class PartRecord:
 
     Attributes:
         number: the emulator-wide task number (1, 2, ...).
-        part_id, name, sn: the part ID, Piece_Name and the SN at closing time.
+        part_id: the part ID.
+        name: the Piece_Name.
+        sn: the SN at closing time.
         project: the active project when the task opened.
         qc_mode: the inspection mode in effect (1 full, 2 partial).
         customs: Custom_int1..8 as sent.
-        round, rounds: the continuous-mode round of this task and the part's rounds.
+        round: the continuous-mode round of this task.
+        rounds: the part's rounds.
         continuous_mode: what 801 answered.
         items: every measured item, in measuring order.
         features: the Index_Nums measured, in order (a repeat counts once).
@@ -132,7 +137,8 @@ class PartRecord:
         failed_count: items beyond tolerance 1, 2, 3.
         aborted: True if the task was closed without 803.
         abort_reason: why it was aborted, or None.
-        opened_at, closed_at: wall-clock times (``time.time()``).
+        opened_at: when the task opened (wall clock, ``time.time()``).
+        closed_at: when it closed (wall clock).
     """
 
     number: int
