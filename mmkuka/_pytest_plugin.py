@@ -6,8 +6,9 @@ configuring. Fixtures:
 ``mmkuka_emulator``
     A started :class:`~mmkuka.emulator.Emulator` on a free loopback port, stopped
     after the test. The built-in cell unless the test is marked
-    ``@pytest.mark.mmkuka_cell(CELL, profile=PROFILE)`` (CELL: a path, a
-    :class:`~mmkuka.emulator.Cell`, or None; PROFILE optional)::
+    ``@pytest.mark.mmkuka_cell(CELL, profile=PROFILE)`` (CELL: a bundled cell's name
+    such as ``"teaching"``, a path, a :class:`~mmkuka.emulator.Cell`, or None;
+    PROFILE optional)::
 
         import mmkuka
 
@@ -17,7 +18,7 @@ configuring. Fixtures:
             assert mmkuka.MSR_Start_Measure(1, "part", "", 1).MSR_Status == 8100
             assert mmkuka_emulator.open_tasks[1].name == "part"
 
-        @pytest.mark.mmkuka_cell("tests/cells/ng.toml")
+        @pytest.mark.mmkuka_cell("teaching")  # part 1 of the teaching cell is NG
         def test_ng_part(mmkuka_emulator): ...
 
 ``mmkuka_emulator_factory``

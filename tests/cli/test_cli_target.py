@@ -7,6 +7,7 @@ XML's 192.168.174.1, its connection is replaced by a fake that refuses at once.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -19,6 +20,13 @@ from mmkuka._config import bundled_config_path
 from mmkuka._errors import CommunicationError, ConfigError
 
 BUNDLED = str(bundled_config_path())
+
+
+@pytest.fixture(autouse=True)
+def _elsewhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # --xml XML_Kuka_MSR looks in the working directory first: make that one empty, so
+    # the bundled copy is what every test here finds (a checkout holds a copy too).
+    monkeypatch.chdir(tmp_path)
 
 
 def target(xml: str | None = None, host: str | None = None, port: int | None = None) -> Any:

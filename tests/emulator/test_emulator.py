@@ -658,7 +658,8 @@ def test_history_record_as_dict(emu: Emulator) -> None:
 # -- the cell file ---------------------------------------------------------------------
 
 
-BUNDLED_CELLS = ROOT / "mmkuka" / "emulator" / "cells"
+# Where the package is (a checkout, or an installed copy in CI).
+BUNDLED_CELLS = Path(mmkuka.emulator.__file__).resolve().parent / "cells"
 
 
 def test_example_cell_file_loads_and_runs() -> None:
