@@ -9,9 +9,9 @@ request and reply lines, the OUT values and ``session.last_error``::
     python examples/error_handling.py                               # in-process
     python examples/error_handling.py --host 127.0.0.1 --port 4000  # running server
 
-Against a running server (``mmkuka emulator --cell examples/teaching_cell.toml
---port 4000``) the cases that need fault injection (8021 and -99 from a misbehaving
-server) are skipped: only an in-process emulator can be told to misbehave.
+Against a running server (``mmkuka emulator --cell teaching``) the cases that need
+fault injection (8021 and -99 from a misbehaving server) are skipped: only an
+in-process emulator can be told to misbehave.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from mmkuka import (
 # program allows the longest measurement plus a margin (the seed uses 60 s).
 TIME_OUT = 2
 
-# What each code tells the robot program (protocol.md section 4), and what to do.
+# What each status code tells the robot program, and what to do.
 MEANING = {
     8002: "invalid parameter: a value out of range, a wrong field count or format. "
     "mmkuka refuses such arguments before sending, so from Python you meet 8002 only "
@@ -97,9 +97,8 @@ def free_port() -> int:
 
 
 def show_error(session: KrlSession) -> None:
-    """What a -99 leaves behind: ``last_error`` says why (the robot only sees -99)."""
+    """What kind of error a -99 left behind (``show`` has printed ``last_error`` itself)."""
     error = session.last_error
-    print(f"{'':<23}last_error = {type(error).__name__}: {error}")
     print(
         f"{'':<23}(a ConnectionError: {isinstance(error, ConnectionError)}, "
         f"a TimeoutError: {isinstance(error, TimeoutError)})"

@@ -1,14 +1,14 @@
 """One part, single execution: Start -> Measure Feature x3 -> End, with the judgement.
 
 This is the documented single-execution sequence a KUKA program runs for each part
-(see krl_side_by_side.md for the KRL beside it)::
+(docs/krl-side-by-side.md shows the KRL beside it)::
 
     python examples/single_part.py                               # in-process emulator
     python examples/single_part.py --host 127.0.0.1 --port 4000  # a running server
 
 Against a running server, start it with the examples' cell first:
-``mmkuka emulator --cell examples/teaching_cell.toml --port 4000``. Part 1 of that
-cell has features 1..3 and is judged NG (Failed_Count[1..3] = [2, 1, 0]).
+``mmkuka emulator --cell teaching``. Part 1 of that cell has features 1..3 and is
+judged NG (Failed_Count[1..3] = [2, 1, 0]).
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """mmkuka: a Python stand-in for a KUKA robot talking to Mech-Mind's measurement system.
 
-The KRL-named routines (``MM_Init_Socket``, ``MSR_Start_Measure`` ...) are re-exported
-here from :mod:`mmkuka._krl`; :class:`Client` is the Pythonic API; the emulator lives
-in :mod:`mmkuka.emulator`.
+The KRL-named routines (``MM_Init_Socket``, ``MSR_Start_Measure`` ...) and their
+results; :class:`Client`, the Pythonic API; the errors, the configuration and the
+calibration types. The emulator lives in :mod:`mmkuka.emulator`, the wire profile
+and codec in :mod:`mmkuka.protocol`.
 """
 
 import logging
@@ -60,7 +61,7 @@ from mmkuka._krl import (
 from mmkuka._status import Status, describe
 from mmkuka._trace import TraceWriter, read_trace
 from mmkuka._transport import Flags
-from mmkuka.protocol import DEFAULT_PROFILE, Connection, Role, WireProfile, load_profile
+from mmkuka.protocol import DEFAULT_PROFILE, WireProfile, load_profile
 
 __version__ = "0.2.0.dev0"
 
@@ -81,7 +82,6 @@ __all__ = [
     "ConfigError",
     "ConnectError",
     "ConnectTimeout",
-    "Connection",
     "EkiConfig",
     "EndMeasureOut",
     "EndMeasureResult",
@@ -111,7 +111,6 @@ __all__ = [
     "ReplyTimeout",
     "RequestError",
     "RobotMotion",
-    "Role",
     "SimulatedRobot",
     "StartMeasureOut",
     "StartMeasureResult",

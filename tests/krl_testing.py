@@ -18,7 +18,7 @@ from mmkuka.krl_program import KrlSyntaxError, RunResult, parse, run
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
 KRL_EXAMPLES = EXAMPLES / "krl"
-TEACHING_CELL = EXAMPLES / "teaching_cell.toml"
+TEACHING_CELL = ROOT / "mmkuka" / "emulator" / "cells" / "teaching.toml"
 
 
 def write(tmp_path: Path, src: str, dat: str | None = None, name: str = "prog") -> Path:

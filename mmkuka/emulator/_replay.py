@@ -168,7 +168,7 @@ class ReplayBook:
         profile: the emulator's profile (it says where each command's part ID is).
         source: what the answers came from, for messages.
         notes: what loading them found worth saying (skipped lines, unanswered
-            requests); kept in :attr:`notes`.
+            requests); kept in ``notes``.
     """
 
     def __init__(
@@ -297,7 +297,7 @@ def load_replay(
 ) -> ReplayBook:
     """Read the recorded answers of one or more traces (streamed) into a book.
 
-    Lines that are not trace records are skipped and said in :attr:`ReplayBook.notes`
+    Lines that are not trace records are skipped and said in ``ReplayBook.notes``
     (and logged), as are requests that got no complete reply.
 
     Raises:

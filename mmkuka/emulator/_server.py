@@ -150,8 +150,10 @@ class Emulator:
     """A Mech-Metrics server for tests, benches and classrooms.
 
     Args:
-        cell: a :class:`~mmkuka.emulator._cell.Cell`, a cell file path, or None for
-            the built-in cell (:func:`~mmkuka.emulator._cell.default_cell`).
+        cell: a :class:`~mmkuka.emulator._cell.Cell`, a cell file path, the name of
+            a bundled cell (``"teaching"``, ``"example"``), or None for the built-in
+            cell (:func:`~mmkuka.emulator._cell.default_cell`); see
+            :func:`~mmkuka.emulator._cell.load_cell`.
         host: the address to bind; loopback by default (anything else is logged
             as a warning: the emulator has no authentication).
         port: the port; 0 picks a free one (read it from :attr:`port`).
@@ -170,7 +172,7 @@ class Emulator:
         replay: trace path(s) or a :class:`~mmkuka.emulator._replay.ReplayBook`:
             recorded requests are answered with the recorded reply bytes, the rest
             by the state machine (see :mod:`mmkuka.emulator._replay`); the report
-            is :attr:`replay` ``.report()``, logged at :meth:`stop`.
+            is ``replay.report()``, logged at :meth:`stop`.
         strict: strict mode (see :mod:`mmkuka.emulator._state`): 803 with no feature
             measured answers 8005, 805 during that part's measurement 8002. ``None``
             (the default) takes the cell's ``strict`` (itself false by default).

@@ -5,7 +5,7 @@
     from mmkuka.emulator import Emulator
     from mmkuka.krl_program import run
 
-    with Emulator(cell="examples/teaching_cell.toml") as emulator:
+    with Emulator(cell="teaching") as emulator:
         result = run("examples/krl/single_part.src", host=emulator.host, port=emulator.port)
     result.outcome            # Outcome.END
     result.variables["Judge"] # 0

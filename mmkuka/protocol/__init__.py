@@ -6,7 +6,7 @@ parses a connection's bytes; every front-end (the sync and async clients, the
 emulator, the tracer, the proxy's decoder) drives one.
 """
 
-from mmkuka._errors import RequestError
+from mmkuka._errors import RequestError  # importable here too; documented in mmkuka
 from mmkuka.protocol._fields import Field, FieldValue, format_float
 from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer, parse_eos
 from mmkuka.protocol.codec import Reply, Request, WireCodec, default_codec
@@ -44,7 +44,6 @@ __all__ = [
     "Refusal",
     "Reply",
     "Request",
-    "RequestError",
     "Role",
     "WireCodec",
     "WireProfile",

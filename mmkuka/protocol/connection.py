@@ -56,9 +56,9 @@ class Role(enum.Enum):
     """Which end of the connection a :class:`Connection` is."""
 
     ROBOT = "robot"
-    """The client: sends requests, receives replies."""
+    """The client end, which sends requests and receives replies."""
     SERVER = "server"
-    """Mech-Metrics (or the emulator): receives requests, sends replies."""
+    """The Mech-Metrics (or emulator) end, which receives requests and sends replies."""
 
 
 class _NeedData:

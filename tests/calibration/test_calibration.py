@@ -34,6 +34,7 @@ from mmkuka._calibration import (
     SimulatedRobot,
     Workspace,
 )
+from mmkuka._cli import main as cli_main
 from mmkuka._client import Client
 from mmkuka._commands import calibrate as calibrate_cmd
 from mmkuka._config import bundled_config_path, load_config
@@ -398,6 +399,7 @@ def test_garbled_reply_gives_minus_99(serve: Callable[[Handler], Loopback]) -> N
     assert isinstance(session.last_error, mmkuka.ProtocolError)
 
 
+@pytest.mark.slow
 def test_connect_refused_gives_minus_99() -> None:
     with socket.create_server((HOST, 0)) as probe:
         port = probe.getsockname()[1]  # closed again below: nothing listens there
@@ -426,6 +428,7 @@ def test_a_server_that_never_finishes_is_bounded_by_max_points(
     assert info.value.result.points == 2
 
 
+@pytest.mark.slow
 def test_a_silent_server_is_bounded_by_time_out(serve: Callable[[Handler], Loopback]) -> None:
     answers = iter([reply(P1)])
     server = serve(lambda line: next(answers, SILENT))  # answers once, then never again
@@ -440,6 +443,7 @@ def test_a_silent_server_is_bounded_by_time_out(serve: Callable[[Handler], Loopb
         client.calibrate(2, 1, 0, 0, robot=SimulatedRobot())
 
 
+@pytest.mark.slow
 def test_each_reply_has_its_own_time_out(serve: Callable[[Handler], Loopback]) -> None:
     # Six replies 0.1 s apart take longer than one Time_Out of 0.3 s in all: fine.
     pending = [reply(P1)] * 5 + [reply(END, done=1)]
@@ -464,6 +468,7 @@ def test_wait_time_is_honoured_with_a_fake_sleep(serve: Callable[[Handler], Loop
     assert waits == [2.0, 2.0]  # after each point, not after the end pose
 
 
+@pytest.mark.slow
 def test_wait_time_is_honoured_for_real(serve: Callable[[Handler], Loopback]) -> None:
     server = serve(scripted(reply(P1), reply(P2), reply(END, done=1)))
     with client_for(server.port) as client:
@@ -520,6 +525,7 @@ def test_progress_callback_and_info_logging(
         ((1, 1, 0, "0"), "Ext"),
     ],
 )
+@pytest.mark.slow
 def test_invalid_arguments_raise_before_connecting(
     serve: Callable[[Handler], Loopback], args: tuple[Any, ...], parameter: str
 ) -> None:
@@ -603,15 +609,26 @@ def test_cli_runs_a_calibration(
     assert driver.finished and driver.reported_poses == (P1.pose, P2.pose)
 
 
-def test_cli_reports_failures(capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.slow
+def test_cli_reports_failures_once(capsys: pytest.CaptureFixture[str]) -> None:
     with socket.create_server((HOST, 0)) as probe:
         port = probe.getsockname()[1]
     argv = ["calibrate", "--host", HOST, "--port", str(port), "--timeout", "0.3"]
-    assert _cli(argv) == 1
+    assert cli_main(argv) == 1
     captured = capsys.readouterr()
-    assert "TOP_Status = -99" in captured.out and "reason:" in captured.err
-    assert _cli([*argv, "--wait", "-1"]) == 2
-    assert "Wait_time" in capsys.readouterr().err
+    assert "TOP_Status = -99" in captured.out
+    # The reason once, from the command; not a second time as a log warning.
+    assert captured.err.startswith(f"reason: MM_Calib: connect to 127.0.0.1:{port} failed after ")
+    assert captured.err.endswith("[Errno 111] Connection refused (each reply within 0.3 s)\n")
+    assert captured.err.count("\n") == 1
+    # Refused before anything is printed or sent.
+    assert cli_main([*argv, "--wait", "-1"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err == (
+        "mmkuka calibrate: --wait=-1.0 is invalid: must be a number of seconds, "
+        "0 <= value <= 3600\n"
+    )
 
 
 def test_a_robot_returning_plain_tuples_is_refused_clearly(

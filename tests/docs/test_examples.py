@@ -2,7 +2,7 @@
 
 Every example is run as a user runs it (``python examples/NAME.py``, a subprocess),
 first with its own in-process emulator, then with ``--host 127.0.0.1 --port P``
-against an emulator this test starts. ``krl_side_by_side.md`` is checked against the
+against an emulator this test starts. ``docs/krl-side-by-side.md`` is checked against the
 library: its Python program is run and every request and reply line of its table
 must be what crossed the wire. Nothing connects anywhere but 127.0.0.1.
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import re
+import socket
 import subprocess
 import sys
 from collections.abc import Iterator, Sequence
@@ -23,8 +24,8 @@ from mmkuka.protocol import DEFAULT_PROFILE
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "examples"
-CELL = EXAMPLES / "teaching_cell.toml"
-SIDE_BY_SIDE = EXAMPLES / "krl_side_by_side.md"
+CELL = "teaching"  # the bundled cell the examples are written against
+SIDE_BY_SIDE = ROOT / "docs" / "krl-side-by-side.md"
 TIMEOUT_S = 60
 
 
@@ -230,6 +231,7 @@ IN_PROCESS: list[tuple[str, tuple[str, ...], int, list[str]]] = [
     IN_PROCESS,
     ids=[f"{s}{' ' + ' '.join(a) if a else ''}" for s, a, _, _ in IN_PROCESS],
 )
+@pytest.mark.slow
 def test_example_in_process(
     script: str, args: tuple[str, ...], exit_status: int, expected: list[str]
 ) -> None:
@@ -253,11 +255,12 @@ def test_every_example_is_tested() -> None:
 
 @pytest.fixture
 def server() -> Iterator[Emulator]:
-    """The emulator a user would start with ``mmkuka emulator --cell teaching_cell.toml``."""
+    """The emulator a user would start with ``mmkuka emulator --cell teaching``."""
     with Emulator(cell=CELL, host="127.0.0.1", port=0) as emulator:
         yield emulator
 
 
+@pytest.mark.slow
 def test_examples_against_a_running_server(server: Emulator) -> None:
     """One server, the examples in turn (as a user would run them), via --host/--port."""
     where = ("--host", "127.0.0.1", "--port", str(server.port))
@@ -317,7 +320,20 @@ def test_examples_against_a_running_server(server: Emulator) -> None:
     assert len(server.calibration.reported) == 12
 
 
-# -- krl_side_by_side.md ---------------------------------------------------------------
+@pytest.mark.parametrize("script", ["single_part.py", "multi_robot.py"])
+@pytest.mark.slow
+def test_a_minus_99_prints_last_error(script: str) -> None:
+    with socket.socket() as holder:  # bound, never listening: every connect is refused
+        holder.bind(("127.0.0.1", 0))
+        port = holder.getsockname()[1]
+        done = run(script, "--port", str(port))
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "MSR_Status -99" in done.stdout or "MSR_Status = -99" in done.stdout
+    expected = f"last_error = ConnectError: MSR_SW_PROJ: connect to 127.0.0.1:{port} failed"
+    assert expected in done.stdout
+
+
+# -- docs/krl-side-by-side.md ----------------------------------------------------------
 
 # The seed's KRL call examples: the document must show each one, exactly.
 SEED_CALLS = [
@@ -355,7 +371,7 @@ def _code(cell: str) -> str:
 def test_side_by_side_shows_every_seed_call() -> None:
     rows = _table_rows(SIDE_BY_SIDE.read_text(encoding="utf-8"))
     assert sorted(_code(r[0]) for r in rows) == sorted(SEED_CALLS)
-    program = re.search(r"```krl\n(.*?)```", SIDE_BY_SIDE.read_text(encoding="utf-8"), re.S)
+    program = re.search(r"```text\n(DEF .*?)```", SIDE_BY_SIDE.read_text(encoding="utf-8"), re.S)
     assert program is not None
     for call in SEED_CALLS:
         assert call in program.group(1), call
@@ -367,7 +383,7 @@ def test_side_by_side_wire_lines_are_what_the_library_sends(
     markdown = SIDE_BY_SIDE.read_text(encoding="utf-8")
     # The document's Python program, run as a user would, against this test's server.
     # Wait_time 2 -> 0: it is not on the wire, and 13 points x 2 s is too slow here.
-    code = re.search(r"```python\n(.*?)```", markdown, re.S)
+    code = re.search(r"```python norun\n(.*?)```", markdown, re.S)
     assert code is not None
     program = code.group(1)
     for old, new in [

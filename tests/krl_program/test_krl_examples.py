@@ -9,13 +9,12 @@ the request lines the two emulators received are compared.
 from __future__ import annotations
 
 import importlib.util
-import re
 from collections.abc import Iterator
 from types import ModuleType
 
 import attrs
 import pytest
-from krl_testing import EXAMPLES, KRL_EXAMPLES, TEACHING_CELL
+from krl_testing import EXAMPLES, KRL_EXAMPLES, ROOT, TEACHING_CELL
 
 from mmkuka.emulator import Cell, Emulator, load_cell
 from mmkuka.krl_program import Outcome, run
@@ -127,9 +126,7 @@ def test_retries_on_minus_99_resend_the_same_line() -> None:
 def test_every_krl_example_has_its_twin_and_is_in_the_side_by_side_page() -> None:
     programs = {p.name for p in KRL_EXAMPLES.glob("*.src")}
     assert programs == set(TWINS)
-    page = (EXAMPLES / "krl_side_by_side.md").read_text(encoding="utf-8")
+    page = (ROOT / "docs" / "krl-side-by-side.md").read_text(encoding="utf-8")
     for program, (script, _, _) in TWINS.items():
-        assert re.search(rf"\[`krl/{re.escape(program)}`\]\(krl/{re.escape(program)}\)", page), (
-            program
-        )
-        assert f"({script})" in page, script
+        assert f"`examples/krl/{program}`" in page, program
+        assert f"`examples/{script}`" in page, script
