@@ -20,6 +20,7 @@ work for callers who never import mmkuka's names::
     ├── MsrError                            the server answered an error status
     │   └── CalibrationFailed
     ├── MoveError (RuntimeError)            the robot could not reach a target
+    ├── MissingDependency (ImportError)     an optional extra is not installed
     ├── NotInitializedError (RuntimeError)  a KRL routine before MM_Init_Socket
     ├── FieldError (ValueError)             received field text breaks its rule
     └── TraceFormatError (ValueError)       a trace file line is not a record
@@ -46,6 +47,7 @@ __all__ = [
     "FieldError",
     "InvalidArgument",
     "LocalProtocolError",
+    "MissingDependency",
     "MmkukaError",
     "MoveError",
     "MsrError",
@@ -233,6 +235,14 @@ class MsrError(MmkukaError):
 
 class MoveError(MmkukaError, RuntimeError):
     """A robot could not reach a target; raise it (or return False) from ``move``."""
+
+
+class MissingDependency(MmkukaError, ImportError):
+    """A feature needs an optional package that is not installed.
+
+    The message names the package and the command that installs it, e.g.
+    ``pip install "mmkuka[web]"`` for the emulator's web view.
+    """
 
 
 class CalibrationLimitExceeded(RemoteProtocolError):

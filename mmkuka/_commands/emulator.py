@@ -7,6 +7,10 @@ port when ``--port 0`` picks one), serves, and exits 0 after SIGINT or SIGTERM. 
 Binds 127.0.0.1 unless ``--host`` names another address; then it prints a warning on
 stderr before serving (the interface has no authentication). ``--history FILE`` keeps
 the finished parts across restarts (see :mod:`mmkuka.emulator._history`).
+
+``--web [HOST:]PORT`` also serves the web view (the page and its JSON control API,
+see :mod:`mmkuka.emulator._web`; needs ``pip install "mmkuka[web]"``) and prints
+``web view: URL``; beyond loopback the URL carries the control token.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import threading
 from types import FrameType
 from typing import Any
 
-from mmkuka._errors import ConfigError
+from mmkuka._errors import ConfigError, MissingDependency
 from mmkuka.emulator._server import Emulator, is_loopback
 
 __all__ = ["register", "run"]
@@ -78,6 +82,18 @@ def register(subparsers: Any) -> None:
         metavar="N",
         help="connections served at once (default 1024)",
     )
+    parser.add_argument(
+        "--web",
+        metavar="[HOST:]PORT",
+        help="also serve the web view (live page and JSON control API) on this address "
+        '(loopback unless HOST says otherwise; needs pip install "mmkuka[web]")',
+    )
+    parser.add_argument(
+        "--web-token",
+        metavar="TOKEN",
+        help="the token the web view's control requests must carry (default: none on "
+        "loopback, a random one printed at start beyond it)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -93,8 +109,10 @@ def run(args: argparse.Namespace) -> int:
             idle_timeout=args.idle_timeout,
             max_connections=args.max_connections,
             history_file=args.history,
+            web=args.web,
+            web_token=args.web_token,
         )
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ValueError, MissingDependency) as exc:
         print(f"mmkuka emulator: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -125,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
                 )
             host = f"[{emulator.host}]" if ":" in emulator.host else emulator.host  # IPv6
             print(f"mmkuka emulator listening on {host}:{emulator.port}", flush=True)
+            if emulator.web is not None:
+                _print_web(emulator)
             print(
                 f"cell: {emulator.cell.source}; profile: {emulator.profile.source}; Ctrl-C to stop",
                 flush=True,
@@ -143,3 +163,20 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _print_web(emulator: Emulator) -> None:
+    web = emulator.web
+    assert web is not None
+    if web.token is None:
+        print(f"web view: {web.url}", flush=True)
+        return
+    if not is_loopback(web.host):
+        print(
+            f"mmkuka emulator: WARNING: the web view listens on {web.host}, not loopback: "
+            "anyone who can reach it can watch; control needs the token below",
+            file=sys.stderr,
+            flush=True,
+        )
+    print(f"web view: {web.url}?token={web.token}", flush=True)
+    print(f"web control token: {web.token} (header X-Mmkuka-Token)", flush=True)

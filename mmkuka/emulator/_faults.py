@@ -43,7 +43,7 @@ from mmkuka._errors import ConfigError
 from mmkuka.protocol._fields import KRL_INT_MAX, KRL_INT_MIN
 from mmkuka.protocol.profile import COMMANDS
 
-__all__ = ["FAULT_KINDS", "Fault", "FaultPlan", "fault_from_mapping"]
+__all__ = ["FAULT_KINDS", "FAULT_OPTIONS", "Fault", "FaultPlan", "fault_from_mapping"]
 
 FAULT_KINDS: tuple[str, ...] = (
     "no_reply",
@@ -57,6 +57,20 @@ FAULT_KINDS: tuple[str, ...] = (
     "status",
 )
 """Every fault kind, see the module documentation."""
+
+FAULT_OPTIONS: dict[str, tuple[str, ...]] = {
+    "no_reply": (),
+    "delay": ("seconds",),
+    "close": (),
+    "partial": ("size",),
+    "split": ("chunk", "pause"),
+    "garbage": ("data",),
+    "wrong_echo": ("echo",),
+    "oversize": ("size",),
+    "status": ("status",),
+}
+"""The parameters each kind uses (besides ``command``, ``part``, ``count``, ``after``
+and ``process``, which every kind has)."""
 
 # Kinds whose output is built from the real reply, so the request is processed.
 _PROCESSING_KINDS = frozenset({"delay", "split", "partial", "wrong_echo"})
@@ -272,6 +286,16 @@ class FaultPlan:
         """The armed faults, in matching order."""
         with self._lock:
             return [a.fault for a in self._active]
+
+    def counts(self) -> list[tuple[Fault, int, int]]:
+        """The armed faults, in matching order, each with ``(seen, fired)``.
+
+        ``seen`` counts the matching requests so far (those let through by ``after``
+        included), ``fired`` the ones the fault applied to; a fault with a
+        ``count`` has ``count - fired`` shots left.
+        """
+        with self._lock:
+            return [(a.fault, a.seen, a.fired) for a in self._active]
 
     def match(self, routine: str | None, part: int | None) -> Fault | None:
         """Return the fault that fires for this request (and count it), or None."""

@@ -36,8 +36,8 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Awaitable, Mapping
-from typing import Any, TypeVar
+from collections.abc import Awaitable, Callable, Mapping
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import attrs
 
@@ -54,6 +54,9 @@ from mmkuka.protocol._fields import FieldValue
 from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer
 from mmkuka.protocol.codec import Request, RequestError, WireCodec
 from mmkuka.protocol.profile import WireProfile, load_profile
+
+if TYPE_CHECKING:
+    from mmkuka.emulator._web import WebView
 
 __all__ = ["Emulator", "RecordedExchange", "is_loopback"]
 
@@ -165,6 +168,18 @@ class Emulator:
         history_file: a JSON Lines file keeping :attr:`history` across restarts:
             loaded here, appended (one line, fsynced) for every closed task before
             the reply is sent, locked while the emulator runs.
+        web: serve the web view (page and JSON control API, see
+            :mod:`mmkuka.emulator._web`) on this address from the emulator's own event
+            loop: ``"[HOST:]PORT"``, a port, or ``(host, port)``; loopback unless a
+            host says otherwise. Needs the ``web`` extra (``pip install "mmkuka[web]"``).
+        web_token: the token control requests of the web view must carry; default:
+            none on loopback, a random one (:attr:`web` ``.token``) beyond it.
+
+    Attributes:
+        listeners: callables run on the event loop with every
+            :class:`RecordedExchange` as it is recorded (before its reply is written).
+            They must be quick and must not raise: the web view's only appends.
+        web: the :class:`~mmkuka.emulator._web.WebView`, or None without ``web``.
 
     Use it as a context manager, or call :meth:`start` and :meth:`stop`::
 
@@ -177,7 +192,9 @@ class Emulator:
     Raises:
         ConfigError: the cell, the profile, the cell's calibration table or the
             history file is unusable.
-        ValueError: a bad argument (port, an empty host, a limit below 1).
+        ValueError: a bad argument (port, an empty host, a limit below 1, a web
+            address).
+        MissingDependency: ``web`` is given and aiohttp is not installed.
     """
 
     def __init__(
@@ -194,6 +211,8 @@ class Emulator:
         max_exchanges: int = 100_000,
         max_history: int = 100_000,
         history_file: str | os.PathLike[str] | None = None,
+        web: str | int | tuple[str, int] | None = None,
+        web_token: str | None = None,
     ) -> None:
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port={port!r} must be an integer 0..65535")
@@ -245,6 +264,12 @@ class Emulator:
         self._connections = 0
         self._closing = False
         self._codes = {r: c.code for r, c in self.profile.commands.items()}
+        self.listeners: list[Callable[[RecordedExchange], None]] = []
+        self.web: WebView | None = None
+        if web is not None:
+            from mmkuka.emulator._web import WebView  # aiohttp only when asked for
+
+            self.web = WebView(self, web, token=web_token)
 
     def __repr__(self) -> str:
         state = "running" if self.running else "stopped"
@@ -290,6 +315,12 @@ class Emulator:
         except BaseException:
             self._close_history()
             raise
+        if self.web is not None:
+            try:
+                self.web.start(self._loop)
+            except BaseException:
+                self.stop()
+                raise
         return self
 
     def _open_history(self) -> None:
@@ -357,6 +388,8 @@ class Emulator:
 
     def stop(self, timeout: float = 10.0) -> None:
         """Close every connection and the listening socket, join the thread; idempotent."""
+        if self.web is not None:
+            self.web.stop()
         thread, loop, event = self._thread, self._loop, self._stop_event
         if thread is not None and loop is not None and event is not None and thread.is_alive():
             with contextlib.suppress(RuntimeError):  # the loop already closed
@@ -714,6 +747,8 @@ class Emulator:
         )
         with self._exchanges_lock:
             self._exchanges.append(exchange)
+        for listener in self.listeners:
+            listener(exchange)
         if log.isEnabledFor(logging.INFO):
             tag = f" [fault {fault.kind}]" if fault else ""
             log.info(

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import collections
 import hashlib
+import itertools
 import logging
 import random
 import threading
@@ -214,7 +215,11 @@ class PartRecord:
 
 @attrs.frozen
 class TaskView:
-    """A snapshot of an open task (see :attr:`CellState.open_tasks`)."""
+    """A snapshot of an open task (see :attr:`CellState.open_tasks`).
+
+    ``customs`` (Custom_int1..8 as sent) and ``continuous_mode`` (what 801 answered)
+    come last, with defaults, so that positional construction keeps working.
+    """
 
     number: int
     part_id: int
@@ -225,6 +230,8 @@ class TaskView:
     round: int
     items: tuple[ItemResult, ...]
     features: tuple[int, ...]
+    customs: tuple[int, ...] = ()
+    continuous_mode: int = 0
 
 
 @attrs.define
@@ -254,6 +261,8 @@ class _Task:
             self.round,
             tuple(self.items.values()),
             tuple(self.features),
+            self.customs,
+            self.continuous_mode,
         )
 
     def record(
@@ -358,6 +367,8 @@ class CellState:
         """Called with every record as it enters the history, under the state lock and
         before the reply is encoded (the emulator's history file appends it here, so a
         reply means the record is on disk)."""
+        self._resets = -1  # reset() below makes it 0
+        self._version = 0
         self.reset()
 
     def reset(self) -> None:
@@ -371,6 +382,9 @@ class CellState:
             self._qc: dict[int, int] = {}
             self._numbers = 0
             self._main_view: PartRecord | None = None
+            self._last: dict[int, PartRecord] = {}  # part ID -> last judged record
+            self._resets += 1
+            self._version += 1
 
     # -- inspection -------------------------------------------------------------------
 
@@ -403,6 +417,55 @@ class CellState:
         with self._lock:
             return self._main_view
 
+    @property
+    def last_results(self) -> dict[int, PartRecord]:
+        """Part ID -> its last judged (not aborted) task, as long as the state lives.
+
+        Kept apart from the history, so a part's last result stays known after
+        ``max_history`` dropped it; :meth:`reset` forgets it.
+        """
+        with self._lock:
+            return dict(self._last)
+
+    @property
+    def version(self) -> int:
+        """A number that grows at every request handled and every reset or restore.
+
+        A reader that polls (the web view) compares it with the last one it saw
+        instead of copying the state to find out whether anything changed.
+        """
+        return self._version
+
+    @property
+    def resets(self) -> int:
+        """How many times :meth:`reset` ran since the state was made."""
+        return self._resets
+
+    def recent(self, count: int) -> list[PartRecord]:
+        """The ``count`` newest records of the history, newest first (no full copy)."""
+        with self._lock:
+            return list(itertools.islice(reversed(self._history), max(0, count)))
+
+    def find(self, sn: str, part_id: int | None = None, limit: int = 50) -> list[PartRecord]:
+        """Closed tasks whose SN contains ``sn`` (any case), newest first.
+
+        Args:
+            sn: the text to look for; empty matches every record.
+            part_id: only this part ID, or None for every part.
+            limit: most records returned.
+        """
+        needle = sn.casefold()
+        found: list[PartRecord] = []
+        with self._lock:
+            for record in reversed(self._history):
+                if len(found) >= limit:
+                    break
+                if part_id is not None and record.part_id != part_id:
+                    continue
+                if needle in record.sn.casefold():
+                    found.append(record)
+        return found
+
     # -- the protocol -----------------------------------------------------------------
 
     def handle(self, request: Request) -> Answer:
@@ -419,9 +482,11 @@ class CellState:
         args = request.args
         if routine == "MSR_SW_PROJ":
             with self._lock:
+                self._version += 1
                 return self._switch_project(int(args["Job"]))
         handler = _HANDLERS[routine]
         with self._lock:
+            self._version += 1
             if self._active is None:
                 return _NO_PROJECT, {}
             part = self.cell.parts.get(int(args[PART_ID_PARAM[routine]]))
@@ -442,7 +507,25 @@ class CellState:
             self._active = job
         return self._ok("MSR_SW_PROJ")
 
-    def _abort(self, part_id: int, reason: str) -> None:
+    def abort_tasks(self, reason: str, part_id: int | None = None) -> list[PartRecord]:
+        """Close open tasks without judging them, as a project switch does.
+
+        Each one goes to the history as aborted with ``reason`` (logged as a warning);
+        the part's next 801 starts afresh and the round is not used up.
+
+        Args:
+            reason: why (kept in the record's ``abort_reason``).
+            part_id: only this part's task, or None for every open task.
+
+        Returns:
+            The aborted records (empty if no such task was open).
+        """
+        with self._lock:
+            self._version += 1
+            ids = list(self._tasks) if part_id is None else [part_id]
+            return [self._abort(pid, reason) for pid in ids if pid in self._tasks]
+
+    def _abort(self, part_id: int, reason: str) -> PartRecord:
         task = self._tasks.pop(part_id)
         record = task.record(None, (0, 0, 0), reason)
         log.warning(
@@ -455,6 +538,7 @@ class CellState:
             reason,
         )
         self._store(record)
+        return record
 
     def restore(self, records: Iterable[PartRecord]) -> None:
         """Start from a saved history (oldest first), as after an emulator restart.
@@ -466,8 +550,10 @@ class CellState:
         they are not part of the history. :attr:`sink` is not called.
         """
         with self._lock:
+            self._version += 1
             self._history.clear()
             self._finished.clear()
+            self._last.clear()
             for record in records:
                 self._keep(record)
                 self._numbers = max(self._numbers, record.number)
@@ -492,8 +578,10 @@ class CellState:
             if self._finished.get(key) is old:
                 del self._finished[key]
         self._history.append(record)
-        if not record.aborted and record.sn:
-            self._finished[(record.part_id, record.sn)] = record
+        if not record.aborted:
+            self._last[record.part_id] = record
+            if record.sn:
+                self._finished[(record.part_id, record.sn)] = record
 
     def _start(self, part: Part, args: Args) -> Answer:
         name = str(args["Piece_Name"])
