@@ -210,9 +210,7 @@ class Browser:
         """Click the middle of an element with real mouse events."""
         x, y = self._center(selector)
         for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
-            self.call(
-                "Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1
-            )
+            self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
 
     def fill(self, selector: str, text: str) -> None:
         """Replace an input's text as a user typing it would."""
@@ -247,9 +245,11 @@ class Browser:
         for event in self.events:
             if event["method"] == "Runtime.exceptionThrown":
                 found.append(str(event["params"]["exceptionDetails"].get("text")))
-            elif event["method"] == "Runtime.consoleAPICalled":
-                if event["params"].get("type") == "error":
-                    found.append(" ".join(str(a.get("value")) for a in event["params"]["args"]))
+            elif (
+                event["method"] == "Runtime.consoleAPICalled"
+                and event["params"].get("type") == "error"
+            ):
+                found.append(" ".join(str(a.get("value")) for a in event["params"]["args"]))
         return found
 
     # -- end --------------------------------------------------------------------------

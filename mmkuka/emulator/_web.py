@@ -17,7 +17,8 @@ How it stays off the TCP service's back:
   (one append) for every exchange; everything else is batched in a tick;
 * every update is encoded once and handed to every page's queue; a page's queue is
   bounded (:attr:`WebView.queue_limit` messages, :attr:`WebView.queue_bytes` bytes):
-  a page whose browser does not keep up has its queue dropped, is sent a ``behind``
+  a page whose browser does not keep up (its socket's send buffer is fixed at 256 KiB,
+  so that shows soon) has its queue dropped, is sent a ``behind``
   event and a fresh ``snapshot`` once it reads again (it resynchronises); one that
   takes nothing for :attr:`WebView.stall_timeout` seconds is disconnected.
 
@@ -69,7 +70,10 @@ TOKEN_HEADER = "X-Mmkuka-Token"
 """The request header that carries the control token."""
 
 _MAX_BODY = 64 * 1024
-_KEEPALIVE_S = 15.0  # an SSE comment now and then keeps proxies and browsers patient
+_KEEPALIVE_S = 15.0
+# The kernel's send buffer of an event stream, fixed (no autotuning up to megabytes):
+# a page that does not read is seen as behind after this much, not after 4 MiB.
+_SSE_SNDBUF = 256 * 1024  # an SSE comment now and then keeps proxies and browsers patient
 _STATIC = {
     "/": ("index.html", "text/html"),
     "/app.js": ("app.js", "text/javascript"),
@@ -155,7 +159,7 @@ def _query_int(request: web.Request, key: str, lo: int, hi: int) -> int | None:
 class _Page:
     """One open page: its bounded queue of encoded messages, and how it fares."""
 
-    def __init__(self, number: int, peer: str, transport: asyncio.BaseTransport | None) -> None:
+    def __init__(self, number: int, peer: str, transport: asyncio.Transport | None) -> None:
         self.number = number
         self.peer = peer
         self.transport = transport
@@ -245,7 +249,9 @@ class WebView:
 
     @staticmethod
     def _asset(name: str) -> bytes:
-        return importlib.resources.files("mmkuka.emulator").joinpath("web", name).read_bytes()
+        return (
+            importlib.resources.files("mmkuka.emulator").joinpath("web").joinpath(name).read_bytes()
+        )
 
     def __repr__(self) -> str:
         return f"WebView({self.url}, {len(self._pages)} page(s))"
@@ -267,9 +273,15 @@ class WebView:
         return f"http://{host}:{self._port}/"
 
     @property
+    def closing(self) -> bool:
+        """True once :meth:`stop` began: pages end their streams."""
+        return self._closing
+
+    @property
     def pages(self) -> list[dict[str, Any]]:
         """Each open page: queued messages and bytes, sent, dropped, resyncs, behind."""
-        return [page.json() for page in sorted(self._pages, key=lambda p: p.number)]
+        pages = list(self._pages)  # one C-level copy: safe from another thread
+        return [page.json() for page in sorted(pages, key=lambda p: p.number)]
 
     # -- lifetime (called by the emulator) ----------------------------------------
 
@@ -493,7 +505,9 @@ class WebView:
             return {}
         if request.content_type != "application/json":
             raise _BadRequest(
-                415, f"the body must be JSON (Content-Type: application/json), not {request.content_type!r}"
+                415,
+                "the body must be JSON (Content-Type: application/json), "
+                f"not {request.content_type!r}",
             )
         try:
             body = json.loads(raw)
@@ -529,6 +543,10 @@ class WebView:
         response = web.StreamResponse(
             headers={"Content-Type": "text/event-stream", "Cache-Control": "no-store"}
         )
+        sock = request.transport.get_extra_info("socket") if request.transport else None
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SSE_SNDBUF)
         await response.prepare(request)
         self._page_numbers += 1
         page = _Page(self._page_numbers, str(request.remote), request.transport)
@@ -537,26 +555,10 @@ class WebView:
         note = "closed by the browser"
         try:
             await self._send(page, response, b"retry: 1000\n\n" + _sse("snapshot", self.snapshot()))
-            while not self._closing:
-                if not page.queue and page.resync is None:
-                    page.wake.clear()
-                    try:
-                        await asyncio.wait_for(page.wake.wait(), _KEEPALIVE_S)
-                    except asyncio.TimeoutError:
-                        await self._send(page, response, b": keep-alive\n\n")
-                        continue
-                    if self._closing:
-                        break
-                if page.resync is not None:
-                    reason, page.resync = page.resync, None
-                    data = _sse("snapshot", self.snapshot())
-                    if reason == "behind":
-                        data = _sse("behind", {"dropped": page.dropped}) + data
-                else:
-                    data = b"".join(page.queue)
-                    page.queue.clear()
-                    page.bytes = 0
-                await self._send(page, response, data)
+            while not self.closing:
+                data = await self._next(page)
+                if data is not None:
+                    await self._send(page, response, data)
         except asyncio.TimeoutError:
             note = f"took nothing for {self.stall_timeout:g} s: disconnected"
             if page.transport is not None:
@@ -567,6 +569,24 @@ class WebView:
             self._pages.discard(page)
             log.info("page #%d (%s) %s", page.number, page.peer, note)
         return response
+
+    async def _next(self, page: _Page) -> bytes | None:
+        """What to send next: queued updates, a snapshot (resync) or a keep-alive."""
+        if not page.queue and page.resync is None:
+            page.wake.clear()
+            try:
+                await asyncio.wait_for(page.wake.wait(), _KEEPALIVE_S)
+            except asyncio.TimeoutError:
+                return b": keep-alive\n\n"
+            return None  # woken: look again (or stop)
+        if page.resync is not None:
+            reason, page.resync = page.resync, None
+            data = _sse("snapshot", self.snapshot())
+            return _sse("behind", {"dropped": page.dropped}) + data if reason == "behind" else data
+        data = b"".join(page.queue)
+        page.queue.clear()
+        page.bytes = 0
+        return data
 
     async def _send(self, page: _Page, response: web.StreamResponse, data: bytes) -> None:
         await asyncio.wait_for(response.write(data), self.stall_timeout)
@@ -579,7 +599,9 @@ class WebView:
 
     async def _api_log(self, request: web.Request) -> web.StreamResponse:
         limit = _query_int(request, "limit", 0, LOG_SIZE)
-        return web.json_response({"log": self.dashboard.log_json(LOG_SIZE if limit is None else limit)})
+        return web.json_response(
+            {"log": self.dashboard.log_json(LOG_SIZE if limit is None else limit)}
+        )
 
     async def _api_parts(self, request: web.Request) -> web.StreamResponse:
         sn = request.query.get("sn", "")
@@ -607,14 +629,17 @@ class WebView:
         if made is None:
             known = ", ".join(f"{c.code} ({c.routine})" for c in profile.commands.values())
             raise _BadRequest(
-                400, f"command={command!r} is neither a KRL routine nor a command code; codes: {known}"
+                400,
+                f"command={command!r} is neither a KRL routine nor a command code; codes: {known}",
             )
         return made.routine
 
     async def _api_arm(self, request: web.Request) -> web.StreamResponse:
         body = await self._body(request, None)  # fault_from_mapping names unknown keys
         if not body:
-            raise _BadRequest(400, f"give a fault: {{\"fault\": one of {', '.join(FAULT_KINDS)}, ...}}")
+            raise _BadRequest(
+                400, f'give a fault: {{"fault": one of {", ".join(FAULT_KINDS)}, ...}}'
+            )
         table = dict(body)
         if "command" in table:
             table["command"] = self._routine(table["command"])
@@ -651,7 +676,9 @@ class WebView:
         fault = armed[int(text)]
         self.emulator.faults.remove(fault)
         self._announce(request, f"fault removed: {fault.describe()}")
-        return web.json_response({"removed": fault.describe(), "faults": self.dashboard.faults_json()})
+        return web.json_response(
+            {"removed": fault.describe(), "faults": self.dashboard.faults_json()}
+        )
 
     async def _api_project(self, request: web.Request) -> web.StreamResponse:
         body = await self._body(request, frozenset({"project"}))

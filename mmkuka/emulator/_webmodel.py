@@ -401,15 +401,12 @@ class Dashboard:
 
     def latency_json(self) -> dict[str, list[list[float]]]:
         """Per command: the kept ``[time, milliseconds]`` samples, oldest first."""
-        return {
-            r: [[round(t, 3), round(v, 3)] for t, v in s] for r, s in self._samples.items()
-        }
+        return {r: [[round(t, 3), round(v, 3)] for t, v in s] for r, s in self._samples.items()}
 
     def commands_json(self) -> list[dict[str, Any]]:
         """Every command of the profile: routine, code, success status."""
         return [
-            {"routine": r, "code": self._codes[r], "success": self._success[r]}
-            for r in self._codes
+            {"routine": r, "code": self._codes[r], "success": self._success[r]} for r in self._codes
         ]
 
     def snapshot(self, server: Mapping[str, Any]) -> dict[str, Any]:

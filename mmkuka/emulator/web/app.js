@@ -171,7 +171,6 @@
     }
     setStatus("live", "Live");
     buildStatic();
-    document.body.dataset.snapshots = String(S.snapshots);
     mark("header", "cell", "data", "faults", "counters", "chart", "log:all", "projects");
   }
 
@@ -202,7 +201,6 @@
       S.tab = "data";
       mark("data", "tabs");
     }
-    document.body.dataset.updates = String(S.updates);
   }
 
   // -- control ------------------------------------------------------------------------
@@ -385,6 +383,9 @@
     if (all.has("chart")) renderChart();
     if (all.has("log:all")) renderLog(true);
     else if (all.has("log")) renderLog(false);
+    // What has been drawn so far (tests and curious users read these).
+    document.body.dataset.snapshots = String(S.snapshots);
+    document.body.dataset.updates = String(S.updates);
   }
 
   function renderTabs() {
