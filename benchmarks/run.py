@@ -75,6 +75,7 @@ FEATURES = 10  # ten 802 per cycle
 PER_COMMAND_MAX = 1.25
 PERSISTENT_MAX = 1.5
 EMULATOR_MAX = 2.0
+WEB_MAX = 1.10  # issue 14: a web page open costs the emulator at most 10 %
 IMPORT_MAX_MS = 150.0
 RSS_GROWTH_MAX = 1 << 20  # bytes: "flat"
 
@@ -110,6 +111,7 @@ class Server:
         self.args = args
         self.cpus = cpus
         self.port = 0
+        self.web_port = 0  # with --web: the web view's port
         self._proc: subprocess.Popen[bytes] | None = None
         self._errors = tempfile.TemporaryFile()  # noqa: SIM115 - closed by stop()
 
@@ -130,6 +132,11 @@ class Server:
         deadline = time.monotonic() + timeout
         for _ in range(1000):  # bounded: a line arrives in a few reads
             match = re.search(rb"listening on ([0-9.]+):(\d+)\s", seen)
+            web = re.search(rb"web view: http://[0-9.]+:(\d+)/", seen)
+            if match and "--web" in self.args and not web:
+                match = None  # the web view's line comes next
+            elif web:
+                self.web_port = int(web.group(1))
             if match:
                 if match.group(1).decode() != HOST:
                     raise BenchError(f"{self.kind} server bound {match.group(1)!r}, not {HOST}")
@@ -603,6 +610,117 @@ def emulator_pairs(
             raise BenchError(f"emulator answered {closed!r} to 803")
 
 
+# A page that keeps up (issue 14): reads its event stream until stdin closes, then
+# prints the bytes, updates and log entries it received. Its own process, so that it
+# shares no GIL with the timed client.
+SSE_READER = r"""
+import socket, sys, threading, time
+sock = socket.create_connection(("127.0.0.1", int(sys.argv[1])), timeout=30)
+sock.sendall(b"GET /events HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
+stop = threading.Event()
+threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
+got = updates = entries = 0
+sock.settimeout(0.25)
+deadline = time.monotonic() + 1800
+while not stop.is_set() and time.monotonic() < deadline:
+    try:
+        chunk = sock.recv(1 << 20)
+    except TimeoutError:
+        continue
+    if not chunk:
+        break
+    got += len(chunk)
+    updates += chunk.count(b"event: update")
+    entries += chunk.count(b'"seq":')
+print(got, updates, entries, flush=True)
+"""
+
+
+def web_page_open(port: int, timeout: float = 10.0) -> bool:
+    """True once the web view counts an open page (its /api/state lists it)."""
+    import http.client
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:  # bounded
+        conn = http.client.HTTPConnection(HOST, port, timeout=5)
+        try:
+            conn.request("GET", "/api/state")
+            if json.loads(conn.getresponse().read())["pages"]:
+                return True
+        except (OSError, ValueError, KeyError):
+            pass
+        finally:
+            conn.close()
+        time.sleep(0.05)
+    return False
+
+
+def web_view_cost(
+    table: Table, cell_file: Path, calls: int, budget: float, cpus: set[int] | None
+) -> None:
+    """The emulator with ``--web`` and a page streaming, against the same without."""
+    import importlib.util
+
+    if importlib.util.find_spec("aiohttp") is None:
+        table.add("web view", 'skipped: aiohttp is not installed (pip install "mmkuka[web]")')
+        return
+    with contextlib.ExitStack() as stack:
+        plain = stack.enter_context(Server("emulator", "--cell", str(cell_file), cpus=cpus))
+        web = stack.enter_context(
+            Server("emulator", "--cell", str(cell_file), "--web", f"{HOST}:0", cpus=cpus)
+        )
+        for server in (plain, web):  # part 1's task open, as in emulator_pairs
+            if not raw_exchange(server.address, b"801,1,bench,,1,0,0,0,0,0,0,0,0\r\n").startswith(
+                b"801,8100,"
+            ):
+                raise BenchError(f"{server.kind} did not open a task")
+        reader = subprocess.Popen(
+            [sys.executable, "-c", SSE_READER, str(web.web_port)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        stack.callback(lambda: reader.poll() is None and reader.kill())
+        if not web_page_open(web.web_port):
+            raise BenchError("the benchmark's page did not connect to the web view")
+        for persistent in (False, True):
+            mode = "persistent" if persistent else "per-command"
+            log(f"   emulator with a web page open vs without, {mode}")
+            with contextlib.ExitStack() as sides:
+                if persistent:
+                    raw_plain, raw_web = RawPersistent(plain.address), RawPersistent(web.address)
+                    sides.callback(raw_plain.close)
+                    sides.callback(raw_web.close)
+                    base, cand = Side(raw_plain, plain), Side(raw_web, web)
+                else:
+                    base = Side(raw_per_command(plain.address), plain)
+                    cand = Side(raw_per_command(web.address), web)
+                interleaved(base, cand, calls, budget)
+            bm, cm = median(base.ns), median(cand.ns)
+            table.add(
+                f"web view {mode}",
+                f"median {us(cm)}, p99 {us(p99(cand.ns))}; server CPU "
+                f"{cand.server_cpu_us():.0f} µs/call (n={len(cand.ns)})",
+                f"no --web {us(bm)}, p99 {us(p99(base.ns))}; server CPU "
+                f"{base.server_cpu_us():.0f} µs",
+                f"{cm / bm:.2f}× (p99 {p99(cand.ns) / p99(base.ns):.2f}×)",
+                f"≤ {WEB_MAX:g}×",
+                cm / bm <= WEB_MAX,
+                median_us=cm / 1000, baseline_median_us=bm / 1000, ratio_median=cm / bm,
+                cpu_us=cand.server_cpu_us(), baseline_cpu_us=base.server_cpu_us(),
+                calls=len(cand.ns),
+            )  # fmt: skip
+        assert reader.stdin is not None
+        out, _ = reader.communicate("", timeout=30)
+        got, updates, entries = (int(v) for v in out.split())
+        if not updates or not entries:
+            raise BenchError(f"the page received no updates ({got} bytes)")
+        table.add(
+            "web view page",
+            f"streamed {got / 2**20:.1f} MiB: {updates} updates, {entries} log entries",
+            target="the log streamed during the run (info)",
+            bytes=got, updates=updates, entries=entries,
+        )  # fmt: skip
+
+
 def cell(table: Table, emulator: tuple[str, int], cycles: int) -> None:
     from mmkuka import Client, KrlSession, load_config
 
@@ -809,6 +927,9 @@ def run_all(args: argparse.Namespace, table: Table, server_cpus: set[int] | None
             lambda: emulator_pairs(table, minimal, emulator, calls, budget)
         )
         section(table, "cell")(lambda: cell(table, emulator.address, cycles))
+        section(table, "web view cost")(
+            lambda: web_view_cost(table, tmp / "cell99.toml", calls, budget, server_cpus)
+        )
         section(table, "RSS")(lambda: memory(table, minimal.address, small, large))
 
 
@@ -827,7 +948,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     elapsed = time.monotonic() - began
     info["load_after"] = [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else []
-    order = ["baseline", "KRL", "Client", "emulator", "cell", "import", "MM_Init", "RSS"]
+    order = ["baseline", "KRL", "Client", "emulator", "web", "cell", "import", "MM_Init", "RSS"]
     table.rows.sort(key=lambda r: next((i for i, p in enumerate(order)
                                         if str(r["row"]).startswith(p)), len(order)))  # fmt: skip
     calls = args.iterations or (1000 if args.quick else 5000)

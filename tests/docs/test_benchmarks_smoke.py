@@ -25,6 +25,8 @@ ROWS = (
     "Client persistent",
     "emulator per-command",
     "emulator persistent",
+    "web view per-command",
+    "web view persistent",
     "cell 99 parts",
     "import mmkuka",
     "MM_Init_Socket",

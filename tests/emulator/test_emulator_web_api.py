@@ -529,3 +529,25 @@ def test_cli_bad_web_address() -> None:
     )  # fmt: skip
     assert done.returncode == 2
     assert "web='nohost:'" in done.stderr and "port" in done.stderr
+
+
+def test_a_bench_drives_it_with_urllib(mmkuka_emulator_factory: Any) -> None:
+    # The pytest bench of docs/web-view.md, with nothing but the standard library.
+    import json
+    import urllib.request
+
+    emu = mmkuka_emulator_factory(web=0)
+
+    def control(path: str, body: object) -> Any:
+        request = urllib.request.Request(
+            emu.web.url + path.lstrip("/"), data=json.dumps(body).encode(),
+            headers={"Content-Type": "application/json"}, method="POST",
+        )  # fmt: skip
+        with urllib.request.urlopen(request) as answer:
+            return json.load(answer)
+
+    assert control("/api/faults", {"fault": "status", "command": 802, "count": 1})["faults"]
+    session = krl(emu)
+    session.MSR_Start_Measure(1, "p", "S", 1)
+    assert session.MSR_Measure_Feature(1, 1) == 8007
+    assert session.MSR_Measure_Feature(1, 1) == 8101
