@@ -441,7 +441,13 @@ class Table:
 
 
 def add_pair(
-    table: Table, label: str, base: Side, cand: Side, limit: float, server_side: bool = False
+    table: Table,
+    label: str,
+    base: Side,
+    cand: Side,
+    limit: float,
+    server_side: bool = False,
+    base_label: str | None = None,
 ) -> None:
     """A row comparing ``cand`` with ``base``; CPU per call of the client or the server."""
     bm, bp, cm, cp = median(base.ns), p99(base.ns), median(cand.ns), p99(cand.ns)
@@ -452,7 +458,8 @@ def add_pair(
     else:
         cpu, base_cpu = cand.cpu_us(), base.cpu_us()
         what = "client CPU"
-    base_label = "minimal server" if server_side else "baseline"
+    if base_label is None:
+        base_label = "minimal server" if server_side else "baseline"
     table.add(
         label,
         f"median {us(cm)}, p99 {us(cp)}; {what} {cpu:.0f} µs/call (n={len(cand.ns)})",
@@ -579,6 +586,23 @@ def layer_pairs(table: Table, address: tuple[str, int], calls: int, budget: floa
         add_pair(table, label, base, cand, limit)
 
 
+def server_pair(
+    base_server: Server, cand_server: Server, persistent: bool, calls: int, budget: float
+) -> tuple[Side, Side]:
+    """The raw client against two servers, interleaved; their server CPU recorded."""
+    with contextlib.ExitStack() as stack:
+        if persistent:
+            raw_base = RawPersistent(base_server.address)
+            stack.callback(raw_base.close)
+            raw_cand = RawPersistent(cand_server.address)
+            stack.callback(raw_cand.close)
+            base, cand = Side(raw_base, base_server), Side(raw_cand, cand_server)
+        else:
+            base = Side(raw_per_command(base_server.address), base_server)
+            cand = Side(raw_per_command(cand_server.address), cand_server)
+        return interleaved(base, cand, calls, budget)
+
+
 def emulator_pairs(
     table: Table, minimal: Server, emulator: Server, calls: int, budget: float
 ) -> None:
@@ -590,19 +614,7 @@ def emulator_pairs(
         for persistent in (False, True):
             mode = "persistent" if persistent else "per-command"
             log(f"   raw client: emulator vs minimal server, {mode}")
-            with contextlib.ExitStack() as stack:
-                if persistent:
-                    raw_min, raw_emu = (
-                        RawPersistent(minimal.address),
-                        RawPersistent(emulator.address),
-                    )
-                    stack.callback(raw_min.close)
-                    stack.callback(raw_emu.close)
-                    base, cand = Side(raw_min, minimal), Side(raw_emu, emulator)
-                else:
-                    base = Side(raw_per_command(minimal.address), minimal)
-                    cand = Side(raw_per_command(emulator.address), emulator)
-                interleaved(base, cand, calls, budget)
+            base, cand = server_pair(minimal, emulator, persistent, calls, budget)
             add_pair(table, f"emulator {mode}", base, cand, EMULATOR_MAX, server_side=True)
     finally:
         closed = raw_exchange(emulator.address, b"803,1\r\n")
@@ -684,30 +696,8 @@ def web_view_cost(
         for persistent in (False, True):
             mode = "persistent" if persistent else "per-command"
             log(f"   emulator with a web page open vs without, {mode}")
-            with contextlib.ExitStack() as sides:
-                if persistent:
-                    raw_plain, raw_web = RawPersistent(plain.address), RawPersistent(web.address)
-                    sides.callback(raw_plain.close)
-                    sides.callback(raw_web.close)
-                    base, cand = Side(raw_plain, plain), Side(raw_web, web)
-                else:
-                    base = Side(raw_per_command(plain.address), plain)
-                    cand = Side(raw_per_command(web.address), web)
-                interleaved(base, cand, calls, budget)
-            bm, cm = median(base.ns), median(cand.ns)
-            table.add(
-                f"web view {mode}",
-                f"median {us(cm)}, p99 {us(p99(cand.ns))}; server CPU "
-                f"{cand.server_cpu_us():.0f} µs/call (n={len(cand.ns)})",
-                f"no --web {us(bm)}, p99 {us(p99(base.ns))}; server CPU "
-                f"{base.server_cpu_us():.0f} µs",
-                f"{cm / bm:.2f}× (p99 {p99(cand.ns) / p99(base.ns):.2f}×)",
-                f"≤ {WEB_MAX:g}×",
-                cm / bm <= WEB_MAX,
-                median_us=cm / 1000, baseline_median_us=bm / 1000, ratio_median=cm / bm,
-                cpu_us=cand.server_cpu_us(), baseline_cpu_us=base.server_cpu_us(),
-                calls=len(cand.ns),
-            )  # fmt: skip
+            base, cand = server_pair(plain, web, persistent, calls, budget)
+            add_pair(table, f"web view {mode}", base, cand, WEB_MAX, True, "no --web")
         assert reader.stdin is not None
         out, _ = reader.communicate("", timeout=30)
         got, updates, entries = (int(v) for v in out.split())

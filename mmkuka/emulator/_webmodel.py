@@ -26,6 +26,8 @@ import time
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
+import attrs
+
 from mmkuka import __version__
 from mmkuka._status import describe
 from mmkuka._trace import decode_record, gist, show_bytes
@@ -97,44 +99,15 @@ def record_json(record: PartRecord) -> dict[str, Any]:
 
 
 def _task_json(task: TaskView) -> dict[str, Any]:
-    return {
-        "number": task.number,
-        "part_id": task.part_id,
-        "name": task.name,
-        "sn": task.sn,
-        "project": task.project,
-        "qc_mode": task.qc_mode,
-        "customs": list(task.customs),
-        "continuous_mode": task.continuous_mode,
-        "round": task.round,
-        "features": list(task.features),
-        "items": [
-            {
-                "feature": i.feature,
-                "name": i.name,
-                "nominal": i.nominal,
-                "value": i.value,
-                "deviation": i.deviation,
-                "tolerances": list(i.tolerances),
-                "beyond": i.beyond,
-            }
-            for i in task.items
-        ],
-    }
+    return attrs.asdict(task, recurse=True)  # tuples become JSON lists
+
+
+_SUMMARY = ("number", "part_id", "name", "sn", "judge", "failed_count", "aborted",
+            "abort_reason", "closed_at")  # fmt: skip
 
 
 def _summary(record: PartRecord) -> dict[str, Any]:
-    return {
-        "number": record.number,
-        "part_id": record.part_id,
-        "name": record.name,
-        "sn": record.sn,
-        "judge": record.judge,
-        "failed_count": list(record.failed_count),
-        "aborted": record.aborted,
-        "abort_reason": record.abort_reason,
-        "closed_at": record.closed_at,
-    }
+    return {name: getattr(record, name) for name in _SUMMARY}
 
 
 def fault_json(
