@@ -114,8 +114,8 @@ def parse_web_address(value: object) -> tuple[str, int]:
     if isinstance(value, str):
         try:
             return parse_address(value)
-        except ValueError as exc:
-            raise ValueError(f"web={value!r}: {exc}") from None
+        except ValueError as exc:  # its message starts with the text itself
+            raise ValueError(f"web={value!r}: {str(exc).split(': ', 1)[-1]}") from None
     raise ValueError(f"web={value!r}: {forms}")
 
 
@@ -229,7 +229,8 @@ class WebView:
         if token is not None and (
             not isinstance(token, str) or not 8 <= len(token) <= 256 or not token.isprintable()
         ):
-            raise ValueError("web_token must be 8..256 printable characters")
+            length = len(token) if isinstance(token, str) else type(token).__name__
+            raise ValueError(f"web_token ({length}) must be 8..256 printable characters")
         self.emulator = emulator
         self._requested = (host, port)
         self._host, self._port = host, port
