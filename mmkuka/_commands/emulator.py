@@ -12,6 +12,10 @@ keeps the finished parts across restarts. ``--replay TRACE`` answers the request
 recorded in a trace with the recorded reply bytes and everything else with the state
 machine, and prints at the end which requests were replayed, which fell back and
 which recorded ones never came.
+
+``--web [HOST:]PORT`` also serves the web view (the page and its JSON control API;
+needs ``pip install "mmkuka[web]"``) and prints ``web view: URL``; beyond loopback the
+URL carries the control token.
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ from types import FrameType
 from typing import Any
 
 from mmkuka._commands._common import DEFAULT_HOST, DEFAULT_PORT, fail, plain
-from mmkuka._errors import ConfigError
+from mmkuka._errors import ConfigError, MissingDependency
+from mmkuka._net import is_loopback
 from mmkuka.emulator._cell import bundled_cell_names
 from mmkuka.emulator._server import Emulator
 
@@ -97,6 +102,18 @@ def register(subparsers: Any) -> None:
         "measured answers 8005, 805 while that part is being measured 8002 (default: "
         "the cell's 'strict', else off)",
     )
+    parser.add_argument(
+        "--web",
+        metavar="[HOST:]PORT",
+        help="also serve the web view (live page and JSON control API) on this address "
+        '(loopback unless HOST says otherwise; needs pip install "mmkuka[web]")',
+    )
+    parser.add_argument(
+        "--web-token",
+        metavar="TOKEN",
+        help="the token the web view's control requests must carry (default: none on "
+        "loopback, a random one printed at start beyond it)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -114,8 +131,10 @@ def run(args: argparse.Namespace) -> int:
             history_file=args.history,
             replay=args.replay,
             strict=getattr(args, "strict", None),
+            web=args.web,
+            web_token=args.web_token,
         )
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ValueError, MissingDependency) as exc:
         return fail("emulator", exc)
     stop = threading.Event()
 
@@ -136,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
             # A non-loopback address was warned about by the emulator itself (logged).
             host = f"[{emulator.host}]" if ":" in emulator.host else emulator.host  # IPv6
             print(f"mmkuka emulator listening on {host}:{emulator.port}", flush=True)
+            if emulator.web is not None:
+                _print_web(emulator)
             mode = "; strict mode" if emulator.strict else ""
             print(
                 f"cell: {emulator.cell.source}; profile: {emulator.profile.source}{mode}; "
@@ -164,3 +185,20 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _print_web(emulator: Emulator) -> None:
+    web = emulator.web
+    assert web is not None
+    if web.token is None:
+        print(f"web view: {web.url}", flush=True)
+        return
+    if not is_loopback(web.host):
+        print(
+            f"mmkuka emulator: WARNING: the web view listens on {web.host}, not loopback: "
+            "anyone who can reach it can watch; control needs the token below",
+            file=sys.stderr,
+            flush=True,
+        )
+    print(f"web view: {web.url}?token={web.token}", flush=True)
+    print(f"web control token: {web.token} (header X-Mmkuka-Token)", flush=True)
