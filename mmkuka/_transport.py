@@ -86,6 +86,8 @@ _RETRYABLE_ERRNOS = frozenset(
      errno.EHOSTUNREACH}
 )  # fmt: skip
 _connection_ids = itertools.count(1)
+_READ_SIZE = 4096  # replies are a few dozen bytes; a larger one takes more reads
+_DEADLINE_SLACK_S = 0.002  # how far a wait may outlast the deadline rather than re-arm
 
 
 class Flags:
@@ -189,7 +191,7 @@ class Link:
         peer: ``host:port``.
     """
 
-    __slots__ = ("_fresh", "_sock", "_transport", "conn", "id", "peer")
+    __slots__ = ("_fresh", "_sock", "_timeout", "_transport", "conn", "id", "peer")
 
     def __init__(self, transport: Transport, sock: socket.socket) -> None:
         self._transport = transport
@@ -200,6 +202,7 @@ class Link:
         self.id = next(_connection_ids)
         self.peer = transport.peer
         self._fresh = True  # nothing sent on it yet
+        self._timeout = sock.gettimeout() or 0.0  # what the socket waits at most, per call
         transport._opened(self)
 
     @property
@@ -220,6 +223,7 @@ class Link:
             # A non-blocking peek works for any descriptor number (select() does not
             # past 1023); the next send sets its own timeout again.
             sock.settimeout(0)
+            self._timeout = 0.0
             sock.recv(1, socket.MSG_PEEK)
         except BlockingIOError:  # nothing to read: the healthy, usual case
             return True
@@ -260,7 +264,7 @@ class Link:
         try:
             # The descriptor of a socket with a timeout is non-blocking: one read()
             # answers at once (socket.recv would poll first, up to the timeout).
-            early = os.read(sock.fileno(), 65536)
+            early = os.read(sock.fileno(), _READ_SIZE)
         except OSError:  # nothing there (the usual case), or a fault the send reports
             return
         if early:
@@ -280,11 +284,12 @@ class Link:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise ReplyTimeout(f"deadline passed before sending to {self.peer}")
-            if sock.gettimeout() != remaining:
+            if not self._timeout:
                 # A reused socket was peeked at without a timeout. (A fresh one keeps
                 # its connect timeout: a request of a few bytes into an empty socket
-                # buffer does not wait, and the receive below sets the deadline.)
+                # buffer does not wait, and the receive below keeps the deadline.)
                 sock.settimeout(remaining)
+                self._timeout = remaining
             sock.sendall(data)
         except TimeoutError:
             conn.send_failed()
@@ -303,8 +308,12 @@ class Link:
                 error.raw = conn.held()
                 raise error
             try:
-                sock.settimeout(remaining)
-                chunk = sock.recv(65536)
+                if not 0 < self._timeout <= remaining + _DEADLINE_SLACK_S:
+                    # Only when the socket's own timeout could outlast the deadline (a
+                    # timeout that ends sooner just takes another turn of the loop).
+                    sock.settimeout(remaining)
+                    self._timeout = remaining
+                chunk = sock.recv(_READ_SIZE)
             except TimeoutError:
                 continue  # the loop re-checks the deadline and raises ReplyTimeout
             except OSError as exc:
