@@ -47,7 +47,7 @@ import enum
 import logging
 import math
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Generator, Iterator, Mapping
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar, runtime_checkable
 
 import attrs
@@ -65,7 +65,7 @@ from mmkuka.protocol._fields import FieldValue, format_float
 
 if TYPE_CHECKING:
     from mmkuka._transport import Link
-    from mmkuka.protocol.codec import WireCodec
+    from mmkuka.protocol.codec import Reply, Request, WireCodec
 
 __all__ = [
     "DEFAULT_MAX_POINTS",
@@ -75,20 +75,30 @@ __all__ = [
     "POSE_FIELDS",
     "CalibrationFailed",
     "CalibrationLimitExceeded",
+    "CalibrationOp",
+    "CalibrationPlan",
     "CalibrationPoint",
     "CalibrationResult",
     "CalibrationStep",
+    "Drive",
+    "ExchangeRequest",
     "Joints",
     "Move",
     "MoveError",
     "MoveKind",
     "Pose",
+    "ReadE1",
+    "ReadPosition",
     "RobotMotion",
+    "Settle",
     "SimulatedRobot",
     "TargetKind",
     "Workspace",
+    "calibration_steps",
     "check_calibration_args",
     "check_calibration_profile",
+    "checked_position",
+    "plan_calibration",
     "robot_position",
     "run_calibration",
 ]
@@ -514,22 +524,15 @@ def _report(progress: Callable[[CalibrationStep], None] | None, step: Calibratio
         log.exception("calibration progress callback failed on point %d", step.n)
 
 
-def robot_position(robot: RobotMotion) -> tuple[Pose, Joints]:
-    """Read the robot's flange pose and joints, checking the robot returns the right types.
+def checked_position(pose: object, joints: object) -> tuple[Pose, Joints]:
+    """``(pose, joints)`` as a robot reported them, checked to be a Pose and Joints.
 
     A user robot returning a tuple would otherwise fail deep in the codec.
 
-    Args:
-        robot: the robot to ask.
-
-    Returns:
-        ``(pose, joints)``.
-
     Raises:
-        TypeError: ``current_pose()`` is not a :class:`Pose` or ``current_joints()``
-            not a :class:`Joints` (a fault of the robot class, not of the exchange).
+        TypeError: ``pose`` is not a :class:`Pose` or ``joints`` not a :class:`Joints`
+            (a fault of the robot class, not of the exchange).
     """
-    pose, joints = robot.current_pose(), robot.current_joints()
     if not isinstance(pose, Pose):
         raise TypeError(f"robot.current_pose() returned {pose!r}; it must return a mmkuka.Pose")
     if not isinstance(joints, Joints):
@@ -539,14 +542,195 @@ def robot_position(robot: RobotMotion) -> tuple[Pose, Joints]:
     return pose, joints
 
 
+def robot_position(robot: RobotMotion) -> tuple[Pose, Joints]:
+    """Read the robot's flange pose and joints, checking the robot returns the right types.
+
+    Args:
+        robot: the robot to ask.
+
+    Returns:
+        ``(pose, joints)``.
+
+    Raises:
+        TypeError: see :func:`checked_position`.
+    """
+    return checked_position(robot.current_pose(), robot.current_joints())
+
+
+def move_failed(target: Pose | Joints, exc: MoveError) -> bool:
+    """A :class:`MoveError` from ``move`` is a point not reached (state 2): log it."""
+    log.warning("move to %s failed: %s", target, exc)
+    return False
+
+
 def _move(
     robot: RobotMotion, target: Pose | Joints, kind: MoveKind, point: CalibrationPoint
 ) -> bool:
     try:
         return bool(robot.move(target, kind, point))
     except MoveError as exc:
-        log.warning("move to %s failed: %s", target, exc)
-        return False
+        return move_failed(target, exc)
+
+
+# -- the loop, sans-IO ----------------------------------------------------------------
+#
+# The point loop of protocol.md §5 is written once, as a generator that yields what it
+# needs done (read the robot, exchange a request, move, settle) and is sent the answer.
+# A driver does the I/O: run_calibration() with a sync link and robot, and the asyncio
+# driver of mmkuka.aio with an async link and a robot whose methods may be coroutines.
+
+
+@attrs.frozen
+class ReadPosition:
+    """Ask the robot for its pose and joints; answer ``(Pose, Joints)``."""
+
+
+@attrs.frozen
+class ReadE1:
+    """Ask the robot for its external axis value; answer a float."""
+
+
+@attrs.frozen
+class ExchangeRequest:
+    """Send ``request`` on the loop's connection; answer its :class:`Reply`.
+
+    Attributes:
+        request: the 701 request event.
+    """
+
+    request: Request
+
+
+@attrs.frozen
+class Drive:
+    """Move the robot (``robot.move(target, kind, point)``); answer reached (bool)."""
+
+    target: Pose | Joints
+    kind: MoveKind
+    point: CalibrationPoint
+
+
+@attrs.frozen
+class Settle:
+    """Wait ``seconds`` for vibration to settle; answer None."""
+
+    seconds: float
+
+
+CalibrationOp = ReadPosition | ReadE1 | ExchangeRequest | Drive | Settle
+"""What :func:`calibration_steps` asks its driver to do."""
+
+
+@attrs.frozen
+class CalibrationPlan:
+    """The checked arguments of one calibration run (see :func:`plan_calibration`)."""
+
+    kind: MoveKind
+    target: TargetKind
+    wait_s: float
+    ext: float | None
+    max_points: int
+    timeout_s: float
+
+
+def plan_calibration(
+    codec: WireCodec,
+    *,
+    move_type: object,
+    pos_jps: object,
+    wait_time: object,
+    ext: object,
+    timeout: object,
+    max_points: object = DEFAULT_MAX_POINTS,
+) -> CalibrationPlan:
+    """Check a run's arguments and the profile, before anything is sent.
+
+    Raises:
+        InvalidArgument: an argument breaks its rule.
+        ConfigError: the wire profile's 701 reply lacks a needed field.
+    """
+    kind, target, wait_s, e1, limit = check_calibration_args(
+        move_type, pos_jps, wait_time, ext, max_points
+    )
+    seconds = check_seconds("timeout", timeout)
+    check_calibration_profile(codec, target)
+    return CalibrationPlan(kind, target, wait_s, e1, limit, seconds)
+
+
+def calibration_steps(
+    codec: WireCodec,
+    plan: CalibrationPlan,
+    *,
+    peer: str,
+    progress: Callable[[CalibrationStep], None] | None = None,
+) -> Generator[CalibrationOp, Any, CalibrationResult]:
+    """The 701 point loop of protocol.md §5, sans-IO: yields ops, returns the result.
+
+    Sends state 0 with the robot's pose, joints and E1; then for each reply: check
+    ``701`` and ``7101``, move to the returned pose (Pos_Jps 1) or joints (2) with LIN
+    (Move_Type 1) or PTP (2), stop after moving if done = 1, else settle and send state
+    1 (reached) or 2 (failed) with the robot's new pose.
+
+    Args:
+        codec: the wire codec (its profile decides the field order).
+        plan: the checked arguments.
+        peer: the server, for the log.
+        progress: called after every move; an exception in it is logged and ignored.
+
+    Raises:
+        CalibrationLimitExceeded: more than ``plan.max_points`` points handed out.
+        InvalidArgument: the robot's E1 is not a finite number.
+    """
+    kind, target_kind, wait_s = plan.kind, plan.target, plan.wait_s
+    e1_value = plan.ext
+    if e1_value is None:
+        e1_value = check_real("robot.current_e1()", (yield ReadE1()))
+    steps: list[CalibrationStep] = []
+    state = 0
+    log.info(
+        "%s: start (Move_Type %s, Pos_Jps %s, Wait_time %g s, E1 %s) on %s",
+        _ROUTINE, kind.name, target_kind.name, wait_s, format_float(e1_value), peer,
+    )  # fmt: skip
+    while True:
+        pose, joints = yield ReadPosition()
+        args: dict[str, object] = {
+            "State": state,
+            **pose.as_dict(),
+            **joints.as_dict(),
+            "E1": e1_value,
+        }
+        reply: Reply = yield ExchangeRequest(codec.request(_ROUTINE, args))
+        if not reply.ok:
+            log.warning(
+                "%s: server answered %s (%s) after %d point(s)",
+                _ROUTINE, reply.status, describe(reply.status), len(steps),
+            )  # fmt: skip
+            return CalibrationResult(reply.status, tuple(steps))
+        point = CalibrationPoint(
+            Pose.from_mapping(reply.outputs), Joints.from_mapping(reply.outputs), e1_value
+        )
+        final = reply.outputs["Done"] == 1
+        n = len(steps) + 1
+        if not final and n > plan.max_points:
+            raise CalibrationLimitExceeded(
+                plan.max_points, CalibrationResult(reply.status, tuple(steps))
+            )
+        target = point.pose if target_kind is TargetKind.POSE else point.joints
+        reached: bool = yield Drive(target, kind, point)
+        step = CalibrationStep(n, point, target, kind, reached, final)
+        steps.append(step)
+        if final:
+            log_level = logging.INFO if reached else logging.WARNING
+            log.log(log_level, "%s: finished after %d point(s); end pose %s %s",
+                    _ROUTINE, n - 1, target, "reached" if reached else "NOT reached")  # fmt: skip
+            _report(progress, step)
+            return CalibrationResult(reply.status, tuple(steps))
+        log.info("%s: point %d: %s %s %s", _ROUTINE, n, kind.name, target,
+                 "reached" if reached else "not reached")  # fmt: skip
+        _report(progress, step)
+        if wait_s > 0:
+            yield Settle(wait_s)  # let vibration settle before the camera captures
+        state = 1 if reached else 2
 
 
 def run_calibration(
@@ -563,12 +747,7 @@ def run_calibration(
     progress: Callable[[CalibrationStep], None] | None = None,
     sleep: Callable[[float], None] | None = None,
 ) -> CalibrationResult:
-    """Run the 701 point loop of protocol.md §5 on one open ``channel``.
-
-    Sends state 0 with the robot's pose, joints and E1; then for each reply: check
-    ``701`` and ``7101``, move to the returned pose (Pos_Jps 1) or joints (2) with LIN
-    (Move_Type 1) or PTP (2), stop after moving if done = 1, else wait ``wait_time``
-    and send state 1 (reached) or 2 (failed) with the robot's new pose.
+    """Run the 701 point loop (:func:`calibration_steps`) on one open ``link``.
 
     Args:
         link: an open link holding the client's lock; the caller closes it.
@@ -594,54 +773,24 @@ def run_calibration(
         CommunicationError: send/receive failed, or a reply missed its deadline.
         RemoteProtocolError: a reply breaks the protocol.
     """
-    kind, target_kind, wait_s, e1, limit = check_calibration_args(
-        move_type, pos_jps, wait_time, ext, max_points
-    )
-    seconds = check_seconds("timeout", timeout)
-    check_calibration_profile(codec, target_kind)
-    do_sleep = sleep if sleep is not None else time.sleep
-    e1_value = e1 if e1 is not None else check_real("robot.current_e1()", robot.current_e1())
-    steps: list[CalibrationStep] = []
-    state = 0
-    log.info(
-        "%s: start (Move_Type %s, Pos_Jps %s, Wait_time %g s, E1 %s) on %s",
-        _ROUTINE, kind.name, target_kind.name, wait_s, format_float(e1_value), link.peer,
+    plan = plan_calibration(
+        codec, move_type=move_type, pos_jps=pos_jps, wait_time=wait_time, ext=ext,
+        timeout=timeout, max_points=max_points,
     )  # fmt: skip
+    do_sleep = sleep if sleep is not None else time.sleep
+    perform: dict[type[CalibrationOp], Callable[[Any], object]] = {
+        ExchangeRequest: lambda op: link.exchange(op.request, time.monotonic() + plan.timeout_s),
+        ReadPosition: lambda op: robot_position(robot),
+        Drive: lambda op: _move(robot, op.target, op.kind, op.point),
+        ReadE1: lambda op: robot.current_e1(),
+        Settle: lambda op: do_sleep(op.seconds),
+    }
+    steps = calibration_steps(codec, plan, peer=link.peer, progress=progress)
+    answer: object = None
     while True:
-        pose, joints = robot_position(robot)
-        args: dict[str, object] = {
-            "State": state,
-            **pose.as_dict(),
-            **joints.as_dict(),
-            "E1": e1_value,
-        }
-        reply = link.exchange(codec.request(_ROUTINE, args), time.monotonic() + seconds)
-        if not reply.ok:
-            log.warning(
-                "%s: server answered %s (%s) after %d point(s)",
-                _ROUTINE, reply.status, describe(reply.status), len(steps),
-            )  # fmt: skip
-            return CalibrationResult(reply.status, tuple(steps))
-        point = CalibrationPoint(
-            Pose.from_mapping(reply.outputs), Joints.from_mapping(reply.outputs), e1_value
-        )
-        final = reply.outputs["Done"] == 1
-        n = len(steps) + 1
-        if not final and n > limit:
-            raise CalibrationLimitExceeded(limit, CalibrationResult(reply.status, tuple(steps)))
-        target = point.pose if target_kind is TargetKind.POSE else point.joints
-        reached = _move(robot, target, kind, point)
-        step = CalibrationStep(n, point, target, kind, reached, final)
-        steps.append(step)
-        if final:
-            log_level = logging.INFO if reached else logging.WARNING
-            log.log(log_level, "%s: finished after %d point(s); end pose %s %s",
-                    _ROUTINE, n - 1, target, "reached" if reached else "NOT reached")  # fmt: skip
-            _report(progress, step)
-            return CalibrationResult(reply.status, tuple(steps))
-        log.info("%s: point %d: %s %s %s", _ROUTINE, n, kind.name, target,
-                 "reached" if reached else "not reached")  # fmt: skip
-        _report(progress, step)
-        if wait_s > 0:
-            do_sleep(wait_s)  # let vibration settle before the camera captures
-        state = 1 if reached else 2
+        try:
+            op = steps.send(answer)
+        except StopIteration as done:
+            result: CalibrationResult = done.value
+            return result
+        answer = perform[type(op)](op)

@@ -22,8 +22,7 @@ from mmkuka._calibration import (
     CalibrationResult,
     CalibrationStep,
     RobotMotion,
-    check_calibration_args,
-    check_calibration_profile,
+    plan_calibration,
     robot_position,
     run_calibration,
 )
@@ -118,27 +117,62 @@ class Exchange:
     elapsed_s: float
 
 
-class Client:
-    """A connection manager for one Mech-Metrics server.
+def key_args(args: Mapping[str, object]) -> dict[str, object]:
+    """The IN parameters an :class:`~mmkuka.MsrError` names: part ID, then name/SN/feature."""
+    return dict(list(args.items())[:_KEY_ARGS])
 
-    Args:
-        config: an :class:`~mmkuka._config.EkiConfig`, or the XML name/path to load.
-        host, port: override the server of the XML (tests, benches, the emulator).
-        timeout: seconds each call may take in all (connect, send, reply); default
-            the XML's ``TIMEOUT Receive``.
-        persistent: keep one connection for all calls instead of one per call.
-        profile: a :class:`~mmkuka.protocol.profile.WireProfile` or TOML path.
-        config_dir: where to look first for a bare XML name.
-        flags: a :class:`~mmkuka._transport.Flags` to mirror alive/receive flags into.
-        observer: a wire observer (see :mod:`mmkuka._transport`), e.g. a trace writer.
-        connect_policy: connect retry waits.
-        trace: record every request and reply to this JSON Lines file (appended; the
-            :mod:`mmkuka._trace` format, source ``client``), or a
-            :class:`~mmkuka._trace.TraceWriter`. A path is opened here and closed by
-            :meth:`close`; a writer passed in is left for its owner to close.
 
-    Thread-safe: calls from several threads are serialised. For several robots in
-    parallel, use one client per robot.
+def padded_customs(customs: object) -> tuple[object, ...]:
+    """``customs`` of :meth:`Client.start_measure` as the eight KRL custom integers.
+
+    Raises:
+        InvalidArgument: not a sequence of at most 8 values (each is checked by the codec).
+    """
+    if isinstance(customs, (str, bytes)) or not isinstance(customs, Sequence) or len(customs) > 8:
+        raise InvalidArgument("customs", customs, "must be a sequence of at most 8 integers")
+    return (*customs, *(0,) * (8 - len(customs)))
+
+
+def start_measure_result(
+    profile: WireProfile, outputs: Mapping[str, FieldValue]
+) -> StartMeasureResult:
+    """The typed result of a successful ``801``."""
+    return StartMeasureResult(
+        int(outputs["MSR_Continuous_Mode"]), profile["MSR_Start_Measure"].success
+    )
+
+
+def end_measure_result(profile: WireProfile, outputs: Mapping[str, FieldValue]) -> EndMeasureResult:
+    """The typed result of a successful ``803``."""
+    counts = (
+        int(outputs["Failed_Count1"]),
+        int(outputs["Failed_Count2"]),
+        int(outputs["Failed_Count3"]),
+    )
+    return EndMeasureResult(int(outputs["Judge"]), counts, profile["MSR_End_Measure"].success)
+
+
+def name_the_call(exc: CommunicationError, routine: str, seconds: float) -> None:
+    """Prefix a failed exchange's message with the routine and its deadline.
+
+    The transport knows the peer; the caller wants the routine and the deadline.
+    """
+    exc.args = (f"{routine}: {exc} (deadline {seconds:.3g} s)", *exc.args[1:])
+
+
+def name_the_calibration(exc: CommunicationError, seconds: float) -> None:
+    """Prefix a failed calibration's message with ``MM_Calib`` and its reply deadline."""
+    exc.args = (f"MM_Calib: {exc} (each reply within {seconds:.3g} s)", *exc.args[1:])
+
+
+class ClientCore:
+    """What :class:`Client` and :class:`mmkuka.aio.AsyncClient` share.
+
+    The configuration, the wire profile and codec, the default timeout, the flags, the
+    trace writer and the transport's endpoint (a :class:`~mmkuka._transport.Transport`:
+    address, connection settings, flags and event subscribers). Only the I/O loop
+    differs between the two clients: :meth:`_attach` hands the endpoint to it.
+    See :class:`Client` for the arguments.
     """
 
     def __init__(
@@ -176,25 +210,79 @@ class Client:
         self.tracer: ClientTracer | None = None
         if trace is not None:
             self.tracer = client_tracer(trace, profile=self.profile)
-        self.transport = Transport(
-            config.ip,
-            config.port,
-            profile=self.codec,
-            connect_timeout=config.connect_timeout_s,
-            eos=config.eos,
-            buffer_limit=config.buffsize_limit,
-            flags=self.flags,
-            alive_flag=config.alive_flag,
-            recv_flag=config.recv_flag,
-            persistent=persistent,
-            observer=observer,
-            listener=self.tracer,
-            connect_policy=connect_policy,
+        self._attach(
+            Transport(
+                config.ip,
+                config.port,
+                profile=self.codec,
+                connect_timeout=config.connect_timeout_s,
+                eos=config.eos,
+                buffer_limit=config.buffsize_limit,
+                flags=self.flags,
+                alive_flag=config.alive_flag,
+                recv_flag=config.recv_flag,
+                persistent=persistent,
+                observer=observer,
+                listener=self.tracer,
+                connect_policy=connect_policy,
+            )
         )
 
+    def _attach(self, endpoint: Transport) -> None:
+        """Take the transport endpoint (the subclass's I/O loop drives it)."""
+        raise NotImplementedError
+
+    @property
+    def endpoint(self) -> Transport:
+        """The transport endpoint: address, settings, flags and event subscribers."""
+        raise NotImplementedError
+
     def __repr__(self) -> str:
-        mode = "persistent" if self.transport.persistent else "per-command"
-        return f"Client({self.transport.peer}, {mode}, timeout={self.timeout}s)"
+        endpoint = self.endpoint
+        mode = "persistent" if endpoint.persistent else "per-command"
+        return f"{type(self).__name__}({endpoint.peer}, {mode}, timeout={self.timeout}s)"
+
+    def _seconds(self, timeout: float | None) -> float:
+        """A call's own timeout, or the client's."""
+        return self.timeout if timeout is None else check_seconds("timeout", timeout)
+
+    def _finish_tracer(self) -> None:
+        if self.tracer is not None:
+            self.tracer.finish()
+
+
+class Client(ClientCore):
+    """A connection manager for one Mech-Metrics server.
+
+    Args:
+        config: an :class:`~mmkuka._config.EkiConfig`, or the XML name/path to load.
+        host, port: override the server of the XML (tests, benches, the emulator).
+        timeout: seconds each call may take in all (connect, send, reply); default
+            the XML's ``TIMEOUT Receive``.
+        persistent: keep one connection for all calls instead of one per call.
+        profile: a :class:`~mmkuka.protocol.profile.WireProfile` or TOML path.
+        config_dir: where to look first for a bare XML name.
+        flags: a :class:`~mmkuka._transport.Flags` to mirror alive/receive flags into.
+        observer: a wire observer (see :mod:`mmkuka._transport`), e.g. a trace writer.
+        connect_policy: connect retry waits.
+        trace: record every request and reply to this JSON Lines file (appended; the
+            :mod:`mmkuka._trace` format, source ``client``), or a
+            :class:`~mmkuka._trace.TraceWriter`. A path is opened here and closed by
+            :meth:`close`; a writer passed in is left for its owner to close.
+
+    Thread-safe: calls from several threads are serialised. For several robots in
+    parallel, use one client per robot.
+    """
+
+    transport: Transport
+
+    def _attach(self, endpoint: Transport) -> None:
+        self.transport = endpoint
+
+    @property
+    def endpoint(self) -> Transport:
+        """The transport endpoint (for Client, the transport itself)."""
+        return self.transport
 
     # -- generic ------------------------------------------------------------------
 
@@ -263,7 +351,7 @@ class Client:
         """
         reply = self.request(routine, args)
         if not reply.ok:
-            raise MsrError(routine, reply.status, dict(list(args.items())[:_KEY_ARGS]))
+            raise MsrError(routine, reply.status, key_args(args))
         return reply.outputs
 
     def _call(self, routine: str, *values: object) -> Mapping[str, FieldValue]:
@@ -311,17 +399,9 @@ class Client:
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed.
         """
-        if (
-            isinstance(customs, (str, bytes))
-            or not isinstance(customs, Sequence)
-            or len(customs) > 8
-        ):
-            raise InvalidArgument("customs", customs, "must be a sequence of at most 8 integers")
-        padded = (*customs, *(0,) * (8 - len(customs)))
+        padded = padded_customs(customs)
         outputs = self._call("MSR_Start_Measure", robot_id, piece_name, piece_sn, qc_mode, *padded)
-        return StartMeasureResult(
-            int(outputs["MSR_Continuous_Mode"]), self.profile["MSR_Start_Measure"].success
-        )
+        return start_measure_result(self.profile, outputs)
 
     def measure_feature(self, robot_id: int, index_num: int) -> None:
         """``802``: measure feature ``index_num`` of the open task.
@@ -351,15 +431,7 @@ class Client:
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed.
         """
-        outputs = self._call("MSR_End_Measure", robot_id)
-        counts = (
-            int(outputs["Failed_Count1"]),
-            int(outputs["Failed_Count2"]),
-            int(outputs["Failed_Count3"]),
-        )
-        return EndMeasureResult(
-            int(outputs["Judge"]), counts, self.profile["MSR_End_Measure"].success
-        )
+        return end_measure_result(self.profile, self._call("MSR_End_Measure", robot_id))
 
     def set_piece_info(self, robot_id: int, piece_sn: str) -> None:
         """``804``: set the serial number of the open task (e.g. a scanned barcode).
@@ -440,10 +512,11 @@ class Client:
                 before connecting).
             CommunicationError: connect/send/receive failed or a reply was late.
         """
-        _, target, *_ = check_calibration_args(move_type, pos_jps, wait_time, ext, max_points)
-        check_calibration_profile(self.codec, target)  # before connecting
+        seconds = plan_calibration(
+            self.codec, move_type=move_type, pos_jps=pos_jps, wait_time=wait_time, ext=ext,
+            timeout=self.timeout if timeout is None else timeout, max_points=max_points,
+        ).timeout_s  # fmt: skip
         robot_position(robot)  # a robot class returning the wrong types fails here, unsent
-        seconds = self.timeout if timeout is None else check_seconds("timeout", timeout)
         start = time.monotonic()
         try:
             with self.transport.link(deadline or start + seconds) as link:
@@ -453,7 +526,7 @@ class Client:
                     progress=progress, sleep=sleep,
                 )  # fmt: skip
         except CommunicationError as exc:
-            exc.args = (f"MM_Calib: {exc} (each reply within {seconds:.3g} s)", *exc.args[1:])
+            name_the_calibration(exc, seconds)
             raise
         if not result.ok:
             raise CalibrationFailed(result)
@@ -466,8 +539,7 @@ class Client:
         try:
             self.transport.close()
         finally:
-            if self.tracer is not None:
-                self.tracer.finish()
+            self._finish_tracer()
 
     def __enter__(self) -> Client:
         return self

@@ -21,7 +21,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from typing import Concatenate, NamedTuple, ParamSpec, TypeVar, overload
+from typing import Any, Concatenate, NamedTuple, ParamSpec, TypeVar, overload
 
 from mmkuka._calibration import (
     DEFAULT_MAX_POINTS,
@@ -32,8 +32,8 @@ from mmkuka._calibration import (
     check_calibration_args,
 )
 from mmkuka._checks import check_int, check_seconds
-from mmkuka._client import Client
-from mmkuka._config import load_config
+from mmkuka._client import Client, ClientCore, key_args
+from mmkuka._config import EkiConfig, load_config
 from mmkuka._errors import (
     CalibrationFailed,
     CommunicationError,
@@ -45,6 +45,7 @@ from mmkuka._status import Status
 from mmkuka._trace import TraceWriter
 from mmkuka._transport import Flags, WireObserver
 from mmkuka.protocol._fields import FieldValue
+from mmkuka.protocol.codec import Reply
 from mmkuka.protocol.profile import COMMANDS, WireProfile
 
 __all__ = [
@@ -164,7 +165,118 @@ class EndMeasureOut(NamedTuple):
     MSR_Status: int
 
 
-class KrlSession:
+class SessionCore:
+    """What :class:`KrlSession` and :class:`mmkuka.aio.AsyncKrlSession` share.
+
+    The configuration of one robot (client, flags, ``Time_Out``, the calibration
+    robot) and the one funnel from an exchange's outcome to a KRL status: a reply's
+    status with its outputs, or -99 for a communication failure with the reason kept
+    in :attr:`last_error`. Where an outcome is kept (per thread, per asyncio task) is
+    the subclass's :meth:`_slot`.
+    """
+
+    client: ClientCore
+
+    def __init__(
+        self,
+        client: ClientCore,
+        *,
+        alive_flag: int,
+        recv_flag: int,
+        time_out: float,
+        robot: RobotMotion | None = None,
+    ) -> None:
+        self.client = client
+        self.robot: RobotMotion = robot if robot is not None else SimulatedRobot()
+        self.calib_max_points = DEFAULT_MAX_POINTS
+        self.flags = client.flags
+        self.alive_flag = alive_flag
+        self.recv_flag = recv_flag
+        self.time_out = time_out
+
+    def _slot(self) -> Any:
+        """The object holding the caller's outcome (``error``, ``calibration``)."""
+        raise NotImplementedError
+
+    @property
+    def last_error(self) -> Exception | None:
+        """Why the caller's last routine did not succeed, or None."""
+        error: Exception | None = getattr(self._slot(), "error", None)
+        return error
+
+    @last_error.setter
+    def last_error(self, error: Exception | None) -> None:
+        self._slot().error = error
+
+    @property
+    def last_calibration(self) -> CalibrationResult | None:
+        """The caller's last ``MM_Calib`` result, or None."""
+        result: CalibrationResult | None = getattr(self._slot(), "calibration", None)
+        return result
+
+    @last_calibration.setter
+    def last_calibration(self, result: CalibrationResult | None) -> None:
+        self._slot().calibration = result
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.client!r}, Time_Out={self.time_out}s)"
+
+    def _outcome(
+        self, routine: str, args: Mapping[str, object], reply: Reply
+    ) -> tuple[int, Mapping[str, FieldValue]]:
+        """A reply as the KRL routine gives it: its status and outputs (0 on an error)."""
+        if reply.ok:
+            self.last_error = None
+        else:
+            self.last_error = MsrError(routine, reply.status, key_args(args))
+            log.info("%s: server answered %s", routine, self.last_error)
+        return reply.status, reply.outputs
+
+    def _failed(
+        self, routine: str, exc: CommunicationError
+    ) -> tuple[int, Mapping[str, FieldValue]]:
+        """A failed exchange as the KRL routine gives it: -99 and every output 0."""
+        return self._communication_failed(routine, exc), self.client.codec.zero_outputs(routine)
+
+    def _communication_failed(self, routine: str, exc: CommunicationError) -> int:
+        """The one place where a failed exchange becomes -99 (kept and logged)."""
+        self.last_error = exc
+        log.warning("%s: communication error, status -99: %s", routine, exc)
+        return COMMUNICATION_ERROR
+
+    def _calibration_limit(
+        self, Move_Type: int, Pos_Jps: int, Wait_time: float, Ext: float, max_points: int | None
+    ) -> int:
+        """``MM_Calib``'s checks before anything is sent; returns the point limit."""
+        limit = self.calib_max_points if max_points is None else max_points
+        check_calibration_args(Move_Type, Pos_Jps, Wait_time, Ext, limit)
+        self.last_calibration = None
+        return limit
+
+    def _calibration_failed(self, exc: CalibrationFailed) -> int:
+        """``MM_Calib`` ended by a server error status: that status is TOP_Status."""
+        self.last_error, self.last_calibration = exc, exc.result
+        log.info("MM_Calib: server answered %s", exc)
+        return exc.status
+
+    def _calibrated(self, result: CalibrationResult) -> int:
+        """``MM_Calib`` finished: TOP_Status 7101."""
+        self.last_error, self.last_calibration = None, result
+        return result.status
+
+
+def start_measure_out(status: int, out: Mapping[str, FieldValue]) -> StartMeasureOut:
+    """``MSR_Start_Measure``'s OUT values from a status and the outputs."""
+    return StartMeasureOut(int(out["MSR_Continuous_Mode"]), status)
+
+
+def end_measure_out(status: int, out: Mapping[str, FieldValue]) -> EndMeasureOut:
+    """``MSR_End_Measure``'s OUT values from a status and the outputs."""
+    counts = FailedCount([int(out[f"Failed_Count{i}"]) for i in (1, 2, 3)])
+    return EndMeasureOut(int(out["Judge"]), counts, status)
+
+
+class KrlSession(SessionCore):
     """What ``MM_Init_Socket`` sets up: one robot's configuration and flags.
 
     Attributes:
@@ -189,6 +301,8 @@ class KrlSession:
     session per robot for parallelism.
     """
 
+    client: Client
+
     def __init__(
         self,
         client: Client,
@@ -198,38 +312,14 @@ class KrlSession:
         time_out: float,
         robot: RobotMotion | None = None,
     ) -> None:
-        self.client = client
-        self.robot: RobotMotion = robot if robot is not None else SimulatedRobot()
-        self._outcome = threading.local()
-        self.calib_max_points = DEFAULT_MAX_POINTS
+        super().__init__(
+            client, alive_flag=alive_flag, recv_flag=recv_flag, time_out=time_out, robot=robot
+        )
+        self._outcome_of_thread = threading.local()
         self.sleep: Callable[[float], None] = time.sleep
-        self.flags = client.flags
-        self.alive_flag = alive_flag
-        self.recv_flag = recv_flag
-        self.time_out = time_out
 
-    @property
-    def last_error(self) -> Exception | None:
-        """Why the calling thread's last routine did not succeed, or None."""
-        error: Exception | None = getattr(self._outcome, "error", None)
-        return error
-
-    @last_error.setter
-    def last_error(self, error: Exception | None) -> None:
-        self._outcome.error = error
-
-    @property
-    def last_calibration(self) -> CalibrationResult | None:
-        """The calling thread's last ``MM_Calib`` result, or None."""
-        result: CalibrationResult | None = getattr(self._outcome, "calibration", None)
-        return result
-
-    @last_calibration.setter
-    def last_calibration(self, result: CalibrationResult | None) -> None:
-        self._outcome.calibration = result
-
-    def __repr__(self) -> str:
-        return f"KrlSession({self.client!r}, Time_Out={self.time_out}s)"
+    def _slot(self) -> threading.local:
+        return self._outcome_of_thread
 
     def _run(self, routine: str, *values: object) -> tuple[int, Mapping[str, FieldValue]]:
         """Run one command; failures become status codes, as the KRL routine does.
@@ -242,19 +332,8 @@ class KrlSession:
         try:
             reply = self.client.request(routine, args, deadline=deadline)
         except CommunicationError as exc:
-            return self._communication_failed(routine, exc), self.client.codec.zero_outputs(routine)
-        if reply.ok:
-            self.last_error = None
-        else:
-            self.last_error = MsrError(routine, reply.status, dict(list(args.items())[:3]))
-            log.info("%s: server answered %s", routine, self.last_error)
-        return reply.status, reply.outputs
-
-    def _communication_failed(self, routine: str, exc: CommunicationError) -> int:
-        """The one place where a failed exchange becomes -99 (kept and logged)."""
-        self.last_error = exc
-        log.warning("%s: communication error, status -99: %s", routine, exc)
-        return COMMUNICATION_ERROR
+            return self._failed(routine, exc)
+        return self._outcome(routine, args, reply)
 
     def MSR_SW_PROJ(self, Robot_Id: int, Job: int) -> int:
         """Switch the active Mech-Metrics project to ``Job`` (800).
@@ -305,12 +384,11 @@ class KrlSession:
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
         """
-        status, out = self._run(
+        return start_measure_out(*self._run(
             "MSR_Start_Measure", RobotID, Piece_Name, Piece_SN, Qc_Mode, Custom_int1,
             Custom_int2, Custom_int3, Custom_int4, Custom_int5, Custom_int6, Custom_int7,
             Custom_int8,
-        )  # fmt: skip
-        return StartMeasureOut(int(out["MSR_Continuous_Mode"]), status)
+        ))  # fmt: skip
 
     def MSR_Measure_Feature(self, RobotID: int, Index_Num: int) -> int:
         """Measure feature ``Index_Num`` of the open task (802).
@@ -341,9 +419,7 @@ class KrlSession:
         Raises:
             InvalidArgument: an argument breaks its rule (nothing was sent).
         """
-        status, out = self._run("MSR_End_Measure", Robot_ID)
-        counts = FailedCount([int(out[f"Failed_Count{i}"]) for i in (1, 2, 3)])
-        return EndMeasureOut(int(out["Judge"]), counts, status)
+        return end_measure_out(*self._run("MSR_End_Measure", Robot_ID))
 
     def MSR_Set_Piece_Info(self, Robot_Id: int, Piece_Sn: str) -> int:
         """Set the serial number of the open task, e.g. a scanned barcode (804).
@@ -422,9 +498,7 @@ class KrlSession:
                 communication failure; the connection is closed first).
         """
         deadline = time.monotonic() + self.time_out  # fixed when called, waiting included
-        limit = self.calib_max_points if max_points is None else max_points
-        check_calibration_args(Move_Type, Pos_Jps, Wait_time, Ext, limit)
-        self.last_calibration = None
+        limit = self._calibration_limit(Move_Type, Pos_Jps, Wait_time, Ext, max_points)
         try:
             result = self.client.calibrate(
                 Move_Type, Pos_Jps, Wait_time, Ext, robot=robot or self.robot,
@@ -432,13 +506,10 @@ class KrlSession:
                 deadline=deadline,
             )  # fmt: skip
         except CalibrationFailed as exc:
-            self.last_error, self.last_calibration = exc, exc.result
-            log.info("MM_Calib: server answered %s", exc)
-            return exc.status
+            return self._calibration_failed(exc)
         except CommunicationError as exc:
             return self._communication_failed("MM_Calib", exc)
-        self.last_error, self.last_calibration = None, result
-        return result.status
+        return self._calibrated(result)
 
     def close(self) -> None:
         """Close the session's persistent connection, if any; idempotent."""
@@ -453,6 +524,38 @@ class KrlSession:
 
 _default_lock = threading.Lock()
 _default_session: KrlSession | None = None
+
+
+def init_config(
+    XML_Name: str,
+    Alive_Flag: object,
+    Recv_Flag: object,
+    Time_Out: object,
+    *,
+    config_dir: str | os.PathLike[str] | None = None,
+) -> tuple[EkiConfig, int, int, float]:
+    """``MM_Init_Socket``'s checks and configuration: ``(config, alive, recv, Time_Out)``.
+
+    Raises:
+        ConfigError: the XML is unusable, or a flag does not match it.
+        InvalidArgument: a flag number or ``Time_Out`` breaks its rule.
+    """
+    rule = f"must be a flag number 1..{Flags.SIZE}"
+    alive = check_int("Alive_Flag", Alive_Flag, 1, Flags.SIZE, rule)
+    recv = check_int("Recv_Flag", Recv_Flag, 1, Flags.SIZE, rule)
+    seconds = check_seconds("Time_Out", Time_Out)
+    config = load_config(XML_Name, config_dir=config_dir)
+    if config.alive_flag != alive:
+        raise ConfigError(
+            f"{config.source}: <ALIVE Set_Flag> is {config.alive_flag}, "
+            f"but Alive_Flag={alive} was given"
+        )
+    if config.recv_flag != recv:
+        raise ConfigError(
+            f"{config.source}: <ELEMENT Tag={config.receive.tag!r}> Set_Flag is "
+            f"{config.recv_flag}, but Recv_Flag={recv} was given"
+        )
+    return config, alive, recv, seconds
 
 
 def MM_Init_Socket(
@@ -503,21 +606,9 @@ def MM_Init_Socket(
         InvalidArgument: a flag number or ``Time_Out`` breaks its rule.
     """
     global _default_session
-    rule = f"must be a flag number 1..{Flags.SIZE}"
-    alive = check_int("Alive_Flag", Alive_Flag, 1, Flags.SIZE, rule)
-    recv = check_int("Recv_Flag", Recv_Flag, 1, Flags.SIZE, rule)
-    seconds = check_seconds("Time_Out", Time_Out)
-    config = load_config(XML_Name, config_dir=config_dir)
-    if config.alive_flag != alive:
-        raise ConfigError(
-            f"{config.source}: <ALIVE Set_Flag> is {config.alive_flag}, "
-            f"but Alive_Flag={alive} was given"
-        )
-    if config.recv_flag != recv:
-        raise ConfigError(
-            f"{config.source}: <ELEMENT Tag={config.receive.tag!r}> Set_Flag is "
-            f"{config.recv_flag}, but Recv_Flag={recv} was given"
-        )
+    config, alive, recv, seconds = init_config(
+        XML_Name, Alive_Flag, Recv_Flag, Time_Out, config_dir=config_dir
+    )
     client = Client(
         config, host=host, port=port, timeout=seconds, persistent=persistent,
         profile=profile, observer=observer, trace=trace,
@@ -546,25 +637,37 @@ def current_session() -> KrlSession:
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
+_S = TypeVar("_S")
 
 
-def _on_default_session(method: Callable[Concatenate[KrlSession, _P], _R]) -> Callable[_P, _R]:
-    """The module-level form of a :class:`KrlSession` routine, on the default session.
+def on_session(
+    method: Callable[Concatenate[_S, _P], _R], current: Callable[[], _S], init: str
+) -> Callable[_P, _R]:
+    """The module-level form of a session routine, on the session ``current()`` gives.
 
     Typed with the method's own signature (mypy and IDEs see the KRL parameters); the
     docstring is the method's, with a note on where it runs.
+
+    Args:
+        method: the session's routine (``KrlSession.MSR_SW_PROJ``).
+        current: gives the default session, or raises NotInitializedError.
+        init: the ``MM_Init_Socket`` that installs it, for the docstring.
     """
 
     @functools.wraps(method)
     def on_default(*args: _P.args, **kwargs: _P.kwargs) -> _R:
-        return method(current_session(), *args, **kwargs)
+        return method(current(), *args, **kwargs)
 
     on_default.__doc__ = (
-        f"Module-level form of :meth:`KrlSession.{method.__name__}` on the default session "
-        "(the last ``MM_Init_Socket``).\n\n"
+        f"Module-level form of :meth:`{method.__qualname__}` on the default session "
+        f"(the last ``{init}``).\n\n"
         "Raises:\n    NotInitializedError: ``MM_Init_Socket`` was not called yet.\n"
     )
     return on_default
+
+
+def _on_default_session(method: Callable[Concatenate[KrlSession, _P], _R]) -> Callable[_P, _R]:
+    return on_session(method, current_session, "MM_Init_Socket")
 
 
 MSR_SW_PROJ = _on_default_session(KrlSession.MSR_SW_PROJ)
