@@ -34,7 +34,7 @@ from mmkuka._trace import ClientTracer, TraceWriter, client_tracer
 from mmkuka._transport import ConnectPolicy, Flags, Transport, WireObserver
 from mmkuka.protocol._fields import FieldValue
 from mmkuka.protocol._framing import PADDING
-from mmkuka.protocol.codec import Reply, WireCodec
+from mmkuka.protocol.codec import Reply, Request, WireCodec
 from mmkuka.protocol.profile import COMMANDS, WireProfile, load_profile
 
 __all__ = [
@@ -245,6 +245,40 @@ class ClientCore:
     def _seconds(self, timeout: float | None) -> float:
         """A call's own timeout, or the client's."""
         return self.timeout if timeout is None else check_seconds("timeout", timeout)
+
+    def _begin(
+        self,
+        routine: str,
+        args: Mapping[str, object],
+        timeout: float | None,
+        deadline: float | None,
+    ) -> tuple[Request, float, float]:
+        """Start a call: ``(request, start, deadline)``; bad arguments raise, unsent."""
+        self.last_exchange = None  # never leave a stale pair behind a refused argument
+        request = self.codec.request(routine, args)
+        start = time.monotonic()
+        if deadline is None:
+            deadline = start + self._seconds(timeout)
+        return request, start, deadline
+
+    def _exchanged(
+        self, routine: str, request: Request, start: float, record: bytes | None
+    ) -> None:
+        """Keep the call's :class:`Exchange` (``record``: the reply, None if none came)."""
+        self.last_exchange = Exchange(routine, request.raw, record, time.monotonic() - start)
+
+    def _exchange_failed(
+        self,
+        exc: CommunicationError,
+        routine: str,
+        request: Request,
+        start: float,
+        deadline: float,
+    ) -> None:
+        """Keep the failed call's :class:`Exchange` and name the call in the error."""
+        raw = exc.raw
+        name_the_call(exc, routine, deadline - start)
+        self._exchanged(routine, request, start, raw.strip(PADDING) if raw else None)
 
     def _finish_tracer(self) -> None:
         if self.tracer is not None:

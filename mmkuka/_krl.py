@@ -168,26 +168,18 @@ class EndMeasureOut(NamedTuple):
 class SessionCore:
     """What :class:`KrlSession` and :class:`mmkuka.aio.AsyncKrlSession` share.
 
-    The configuration of one robot (client, flags, ``Time_Out``, the calibration
-    robot) and the one funnel from an exchange's outcome to a KRL status: a reply's
-    status with its outputs, or -99 for a communication failure with the reason kept
-    in :attr:`last_error`. Where an outcome is kept (per thread, per asyncio task) is
-    the subclass's :meth:`_slot`.
+    The configuration of one robot (client, flags, ``Time_Out``) and the one funnel
+    from an exchange's outcome to a KRL status: a reply's status with its outputs, or
+    -99 for a communication failure with the reason kept in :attr:`last_error`. Where
+    an outcome is kept (per thread, per asyncio task) is the subclass's :meth:`_slot`.
     """
 
     client: ClientCore
 
     def __init__(
-        self,
-        client: ClientCore,
-        *,
-        alive_flag: int,
-        recv_flag: int,
-        time_out: float,
-        robot: RobotMotion | None = None,
+        self, client: ClientCore, *, alive_flag: int, recv_flag: int, time_out: float
     ) -> None:
         self.client = client
-        self.robot: RobotMotion = robot if robot is not None else SimulatedRobot()
         self.calib_max_points = DEFAULT_MAX_POINTS
         self.flags = client.flags
         self.alive_flag = alive_flag
@@ -312,9 +304,8 @@ class KrlSession(SessionCore):
         time_out: float,
         robot: RobotMotion | None = None,
     ) -> None:
-        super().__init__(
-            client, alive_flag=alive_flag, recv_flag=recv_flag, time_out=time_out, robot=robot
-        )
+        super().__init__(client, alive_flag=alive_flag, recv_flag=recv_flag, time_out=time_out)
+        self.robot: RobotMotion = robot if robot is not None else SimulatedRobot()
         self._outcome_of_thread = threading.local()
         self.sleep: Callable[[float], None] = time.sleep
 

@@ -296,6 +296,68 @@ class Link:
                 return event
             raise CommunicationError(f"{self.peer} closed the connection before replying")
 
+    # -- the steps of an exchange, for an I/O loop other than _exchange (asyncio) ------
+
+    def outgoing(self, data: bytes, request: Request | None) -> None:
+        """Log and report the bytes of a request about to be sent."""
+        if wire_log.isEnabledFor(logging.DEBUG):
+            wire_log.debug("tx %s #%d %r", self.peer, self.id, data)
+        transport = self._transport
+        if transport._listening:
+            transport._notify("request", self, request or Request("?", 0, {}, data), data)
+
+    def next_reply(self) -> Reply | None:
+        """The reply once a complete one is held; None while more bytes are needed.
+
+        Raises:
+            RemoteProtocolError: what was received breaks the protocol.
+            CommunicationError: the peer closed before replying.
+        """
+        transport = self._transport
+        try:
+            event = self.conn.next_event()
+        except RemoteProtocolError as exc:
+            if transport._listening:
+                transport._notify("error", self, exc, exc.raw)
+            raise
+        if event is NEED_DATA:
+            return None
+        if isinstance(event, Reply):
+            if transport._recv_flag is not None:
+                # The record is read now; the flag stays on only if another waits.
+                transport._set_flag(transport._recv_flag, self.conn.has_record())
+            if transport._listening:
+                transport._notify("reply", self, event, event.raw)
+            return event
+        raise CommunicationError(f"{self.peer} closed the connection before replying")
+
+    def incoming(self, chunk: bytes) -> None:
+        """Hand received bytes to the connection (``b""``: the peer closed).
+
+        Raises:
+            RemoteProtocolError: more than BUFFSIZE bytes without a record end.
+        """
+        if wire_log.isEnabledFor(logging.DEBUG):
+            wire_log.debug("rx %s #%d %r", self.peer, self.id, chunk)
+        transport = self._transport
+        if not chunk and transport._listening:
+            transport._notify("eof", self, None, b"")
+        try:
+            self.conn.receive_data(chunk)
+        except RemoteProtocolError as exc:
+            if transport._listening:
+                transport._notify("error", self, exc, exc.raw)
+            raise
+
+    def reply_late(self) -> ReplyTimeout:
+        """The error for a reply not complete at the deadline (``raw``: the bytes held)."""
+        error = ReplyTimeout(
+            f"no complete reply from {self.peer} before the deadline"
+            f" ({self.conn.pending} byte(s) of an unfinished record held)"
+        )
+        error.raw = self.conn.held()
+        return error
+
     def close(self) -> None:
         """Close the socket and drop the flags; idempotent.
 
@@ -473,37 +535,46 @@ class Transport:
         except OSError as exc:
             first = exc
         if _retryable(first):
-            policy = self.connect_policy
-            backoff = tenacity.wait_exponential(
-                multiplier=policy.first_wait_s, max=policy.max_wait_s
-            ) + tenacity.wait_random(0, policy.jitter_s)
-
-            def wait(state: tenacity.RetryCallState) -> float:
-                # Never sleep past the connect window: the last attempt comes at its end.
-                return min(backoff(state), max(0.0, limit - time.monotonic()))
-
-            retrying = tenacity.Retrying(
-                stop=tenacity.stop_after_delay(max(0.0, limit - time.monotonic())),
-                wait=wait,
-                retry=tenacity.retry_if_exception(_retryable),
-                sleep=self._sleep,
-                before_sleep=tenacity.before_sleep_log(log, logging.DEBUG),
-                reraise=True,
-            )
+            retrying = tenacity.Retrying(sleep=self._sleep, **self.retry_options(limit))
             try:
                 return retrying(self._connect_once, limit)
             except _DeadlinePassed:
                 pass  # time ran out between refusals: report the refusal, not a timeout
             except OSError as exc:
                 first = exc
+        raise self.connect_failed(first, start) from (
+            None if isinstance(first, TimeoutError) else first
+        )
+
+    def retry_options(self, limit: float) -> dict[str, Any]:
+        """The tenacity options for retrying a refused connect until ``limit``.
+
+        Retries only what :func:`_retryable` allows, with :attr:`connect_policy`'s
+        waits, never sleeping past the connect window (the last attempt comes at its
+        end); the last error is re-raised as it is.
+        """
+        policy = self.connect_policy
+        backoff = tenacity.wait_exponential(
+            multiplier=policy.first_wait_s, max=policy.max_wait_s
+        ) + tenacity.wait_random(0, policy.jitter_s)
+
+        def wait(state: tenacity.RetryCallState) -> float:
+            return min(backoff(state), max(0.0, limit - time.monotonic()))
+
+        return {
+            "stop": tenacity.stop_after_delay(max(0.0, limit - time.monotonic())),
+            "wait": wait,
+            "retry": tenacity.retry_if_exception(_retryable),
+            "before_sleep": tenacity.before_sleep_log(log, logging.DEBUG),
+            "reraise": True,
+        }
+
+    def connect_failed(self, first: OSError, start: float) -> ConnectError:
+        """The error for a connect that failed with ``first`` (timed out or refused)."""
         elapsed = time.monotonic() - start
         if isinstance(first, TimeoutError):
-            raise ConnectTimeout(
-                f"connect to {self.peer} timed out after {elapsed:.3f} s"
-            ) from None
-        raise ConnectError(
-            f"connect to {self.peer} failed after {elapsed:.3f} s: {first}"
-        ) from first
+            return ConnectTimeout(f"connect to {self.peer} timed out after {elapsed:.3f} s")
+        return ConnectError(f"connect to {self.peer} failed after {elapsed:.3f} s: {first}")
 
     # -- exchanges ------------------------------------------------------------------
 
@@ -512,10 +583,13 @@ class Transport:
         if not lock.acquire(blocking=False) and not lock.acquire(
             timeout=max(0.0, deadline - time.monotonic())
         ):
-            raise ReplyTimeout(
-                f"another routine on this connection to {self.peer} was still running "
-                "at the deadline"
-            )
+            raise self.busy()
+
+    def busy(self) -> ReplyTimeout:
+        """The error for a routine whose deadline passed while another one ran."""
+        return ReplyTimeout(
+            f"another routine on this connection to {self.peer} was still running at the deadline"
+        )
 
     @contextmanager
     def link(self, deadline: float) -> Iterator[Link]:
