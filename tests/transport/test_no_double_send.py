@@ -12,19 +12,18 @@ import time
 from collections.abc import Callable
 
 import pytest
+from fault_matrix import AFTER_SEND, AFTER_SEND_TIME_OUT_S, END_REQUEST
 from netutil import exchange_line
 from scripted_server import (
     HOST,
     Action,
     Close,
     ReadLine,
-    Reset,
     ScriptedServer,
     Send,
     Serve,
     Silence,
     Sleep,
-    Trickle,
     reply,
 )
 
@@ -35,19 +34,7 @@ from mmkuka._transport import Transport
 
 MakeServer = Callable[..., ScriptedServer]
 MakeSession = Callable[..., KrlSession]
-TIME_OUT_S = 0.3
-END_REQUEST = b"803,1\r\n"
-
-# Faults that happen after the request was sent: the routine fails, and must not retry.
-AFTER_SEND: list[tuple[str, list[Action]]] = [
-    ("silent", [ReadLine(), Silence()]),
-    ("close before reply", [ReadLine(), Close()]),
-    ("reset before reply", [ReadLine(), Reset()]),
-    ("close mid-line", [ReadLine(), Send(b"803,81"), Close()]),
-    ("garbage", reply(b"garbage\r\n")),
-    ("late reply", [ReadLine(), Sleep(TIME_OUT_S + 0.2), Send(b"803,8102,1,0,0,0\r\n")]),
-    ("slow trickle", [ReadLine(), Trickle(b"803,8102,1,0,0,0\r\n", 0.05)]),
-]
+TIME_OUT_S = AFTER_SEND_TIME_OUT_S
 
 
 @pytest.mark.parametrize("persistent", [False, True], ids=["per-command", "persistent"])
