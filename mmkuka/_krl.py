@@ -16,6 +16,7 @@ the module-level functions. For several robots side by side, keep one session ea
 from __future__ import annotations
 
 import functools
+import inspect
 import logging
 import os
 import threading
@@ -649,6 +650,12 @@ def on_session(
     def on_default(*args: _P.args, **kwargs: _P.kwargs) -> _R:
         return method(current(), *args, **kwargs)
 
+    # functools.wraps lets inspect.signature() follow __wrapped__ to the method, whose
+    # first parameter (the session) the module-level form does not take.
+    signature = inspect.signature(method)
+    on_default.__signature__ = signature.replace(  # type: ignore[attr-defined]
+        parameters=list(signature.parameters.values())[1:]
+    )
     on_default.__doc__ = (
         f"Module-level form of :meth:`{method.__qualname__}` on the default session "
         f"(the last ``{init}``).\n\n"
