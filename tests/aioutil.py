@@ -130,3 +130,53 @@ class CancelAt:
             if here and throw is None:
                 self.cancelled = True
                 throw = asyncio.CancelledError()
+
+
+PARTS = 99
+FEATURES = 10
+
+
+def deviations(part: int) -> list[float]:
+    """The deviation of feature 1..10's one item for ``part`` (tolerances 0.1/0.2/0.3).
+
+    Features 1..part % 4 are beyond tol1; feature 10 of an odd part beyond tol2 too,
+    so that neighbouring parts are judged differently.
+    """
+    values = [0.15 if feature <= part % 4 else 0.0 for feature in range(1, FEATURES + 1)]
+    if part % 2:
+        values[-1] = 0.25
+    return values
+
+
+def judgement(part: int) -> tuple[int, list[int]]:
+    """``(Judge, Failed_Count[1..3])`` the cell of :func:`cell_99` gives ``part``."""
+    values = deviations(part)
+    counts = [sum(1 for v in values if abs(v) > tol) for tol in (0.1, 0.2, 0.3)]
+    return int(counts[0] == 0), counts
+
+
+def cell_99() -> Any:
+    """An emulator cell of parts 1..99, features 1..10 each, judged by :func:`judgement`."""
+    from mmkuka.emulator import cell_from_mapping
+
+    parts = {
+        str(part): {
+            "features": {
+                str(feature): {
+                    "items": [
+                        {
+                            "name": "size",
+                            "nominal": 10.0,
+                            "tol1": 0.1,
+                            "tol2": 0.2,
+                            "tol3": 0.3,
+                            "deviation": deviation,
+                        }
+                    ]
+                }
+                for feature, deviation in enumerate(deviations(part), start=1)
+            }
+        }
+        for part in range(1, PARTS + 1)
+    }
+    return cell_from_mapping({"name": "aio-99-parts", "parts": parts}, source="<aio 99 parts>")
