@@ -19,8 +19,8 @@ import logging
 import sys
 from pathlib import Path
 
-TESTS = Path(__file__).resolve().parent.parent / "tests"
-sys.path[:0] = [str(TESTS), str(TESTS / "transport")]  # the shared helpers, test_leaks
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # shared helpers
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "transport"))
 
 from test_leaks import leak_run
 

@@ -35,6 +35,7 @@ failure, unless ``--strict``); 1 when a section failed or a call got a wrong ans
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import gc
 import json
@@ -51,7 +52,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Awaitable, Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +74,7 @@ FEATURES = 10  # ten 802 per cycle
 
 # Targets of issue 7 §2.
 PER_COMMAND_MAX = 1.25
+AIO_PER_COMMAND_MAX = 1.15  # issue 13: AsyncClient against the minimal asyncio client
 PERSISTENT_MAX = 1.5
 EMULATOR_MAX = 2.0
 IMPORT_MAX_MS = 150.0
@@ -663,12 +665,25 @@ def cell(table: Table, emulator: tuple[str, int], cycles: int) -> None:
         errors.append("threads still running at the deadline")
     for session in sessions.values():
         session.close()
+    cell_row(table, f"cell {PARTS} parts × {cycles} cycles", latencies, errors,
+             sum(done_cycles), wall, cycles)  # fmt: skip
+
+
+def cell_row(
+    table: Table,
+    label: str,
+    latencies: list[list[int]],
+    errors: list[str],
+    total: int,
+    wall: float,
+    cycles: int,
+) -> None:
+    """The row of a 99-part cell run: cycles/s, per-command p50/p99, errors."""
     every = [v for part in latencies for v in part]
-    total = sum(done_cycles)
     if not every:
         raise BenchError(f"no command completed: {errors[:3]}")
     table.add(
-        f"cell {PARTS} parts × {cycles} cycles",
+        label,
         f"{total / wall:.1f} cycles/s ({len(every) / wall:.0f} commands/s); per command "
         f"p50 {ms(median(every))}, p99 {ms(p99(every))}; {len(errors)} errors",
         target="0 errors",
@@ -679,6 +694,228 @@ def cell(table: Table, emulator: tuple[str, int], cycles: int) -> None:
     )  # fmt: skip
     if errors:
         table.failed = True  # a wrong answer is a bug, not a slow machine
+
+
+# ------------------------------------------------------------------- asyncio (issue 13)
+
+AsyncCall = Callable[[], Awaitable[None]]
+
+
+class AsyncSide(Side):
+    """A side whose call is a coroutine function, measured on the running loop."""
+
+    def __init__(self, fn: AsyncCall, server: Server | None = None) -> None:
+        super().__init__(lambda: None, server)
+        self.afn = fn
+
+    async def arun(self, count: int, keep: bool = True) -> None:
+        fn, clock, out = self.afn, time.perf_counter_ns, self.ns
+        cpu_before = time.thread_time_ns()
+        if keep:
+            for _ in range(count):
+                start = clock()
+                await fn()
+                out.append(clock() - start)
+            self.cpu_ns += time.thread_time_ns() - cpu_before
+        else:
+            for _ in range(count):
+                await fn()
+
+
+async def ainterleaved(a: AsyncSide, b: AsyncSide, calls: int, budget_s: float) -> None:
+    """:func:`interleaved` on the event loop: alternating batches of ``BATCH`` calls."""
+    gc.collect()
+    await a.arun(BATCH, keep=False)  # warm-up
+    await b.arun(BATCH, keep=False)
+    deadline = time.monotonic() + budget_s
+    for n in range(max(2, math.ceil(calls / BATCH))):
+        first, second = (a, b) if n % 2 == 0 else (b, a)
+        await first.arun(BATCH)
+        await second.arun(BATCH)
+        if time.monotonic() > deadline:
+            break
+
+
+def _check(reply: bytes, address: tuple[str, int]) -> None:
+    if reply != REPLY:
+        raise BenchError(f"asyncio raw client got {reply!r} from {address}")
+
+
+async def _aread_reply(loop: asyncio.AbstractEventLoop, sock: socket.socket) -> bytes:
+    data = await loop.sock_recv(sock, 256)
+    for _ in range(64):  # bounded; one recv is the rule on loopback
+        if not data or data.endswith(b"\n"):
+            break
+        more = await loop.sock_recv(sock, 256)
+        if not more:
+            break
+        data += more
+    return data
+
+
+def araw_per_command(address: tuple[str, int]) -> AsyncCall:
+    """The asyncio floor: the leanest timed client, ``loop.sock_*`` on a non-blocking
+    socket and one timer for the whole call (as ``settimeout`` is the sync floor's)."""
+    loop = asyncio.get_running_loop()
+
+    async def call() -> None:
+        task = asyncio.current_task()
+        assert task is not None
+        timer = loop.call_at(loop.time() + TIME_OUT, task.cancel)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            sock.setblocking(False)
+            await loop.sock_connect(sock, address)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            await loop.sock_sendall(sock, REQUEST)
+            reply = await _aread_reply(loop, sock)
+        finally:
+            timer.cancel()
+            sock.close()
+        _check(reply, address)
+
+    return call
+
+
+class ARawPersistent:
+    """The asyncio floor on one connection: send one line, read one line, timed."""
+
+    def __init__(self, address: tuple[str, int]) -> None:
+        self.address = address
+        self.sock = raw_connect(address)
+        self.sock.setblocking(False)
+
+    async def __call__(self) -> None:
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+        timer = loop.call_at(loop.time() + TIME_OUT, task.cancel)
+        try:
+            await loop.sock_sendall(self.sock, REQUEST)
+            reply = await _aread_reply(loop, self.sock)
+        finally:
+            timer.cancel()
+        _check(reply, self.address)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def aio_pairs(table: Table, address: tuple[str, int], calls: int, budget: float) -> None:
+    """AsyncClient and the async KRL session against the minimal asyncio client."""
+    from mmkuka.aio import AsyncClient, MM_Init_Socket
+
+    async def body() -> None:
+        pooled = {False: AsyncSide(araw_per_command(address)),
+                  True: AsyncSide(araw_per_command(address))}  # fmt: skip
+        results: list[tuple[str, Side, Side, float]] = []
+        for persistent in (False, True):
+            mode = "persistent" if persistent else "per-command"
+            for layer in ("AsyncClient", "KRL"):
+                log(f"   aio {layer} {mode} vs the asyncio baseline")
+                raw = ARawPersistent(address) if persistent else None
+                base = AsyncSide(raw if raw is not None else araw_per_command(address))
+                client = AsyncClient(
+                    XML_NAME, host=address[0], port=address[1], timeout=TIME_OUT,
+                    persistent=persistent, config_dir=config_dir(),
+                )  # fmt: skip
+                session = await MM_Init_Socket(
+                    XML_NAME, ALIVE_FLAG, RECV_FLAG, TIME_OUT, host=address[0],
+                    port=address[1], config_dir=config_dir(), persistent=persistent,
+                    install=False,
+                )  # fmt: skip
+                if layer == "AsyncClient":
+
+                    async def cand_call(measure: Any = client.measure_feature) -> None:
+                        await measure(1, 1)  # raises on anything but 8101
+
+                else:
+
+                    async def cand_call(session: Any = session) -> None:
+                        status = await session.MSR_Measure_Feature(1, 1)
+                        if status != 8101:
+                            raise BenchError(f"aio MSR_Measure_Feature -> {status} "
+                                             f"({session.last_error})")  # fmt: skip
+
+                cand = AsyncSide(cand_call)
+                try:
+                    await ainterleaved(base, cand, calls, budget)
+                finally:
+                    await client.close()
+                    await session.close()
+                    if raw is not None:
+                        raw.close()
+                pooled[persistent].ns += base.ns
+                pooled[persistent].cpu_ns += base.cpu_ns
+                limit = AIO_PER_COMMAND_MAX if not persistent else PERSISTENT_MAX
+                results.append((f"aio {layer} {mode}", base, cand, limit))
+        for persistent in (False, True):
+            mode = "persistent" if persistent else "per-command"
+            side = pooled[persistent]
+            table.add(
+                f"aio baseline {mode}",
+                f"median {us(median(side.ns))}, p99 {us(p99(side.ns))}; "
+                f"client CPU {side.cpu_us():.0f} µs/call (n={len(side.ns)})",
+                target="the floor: minimal asyncio client ↔ minimal server",
+                median_us=median(side.ns) / 1000, p99_us=p99(side.ns) / 1000,
+                calls=len(side.ns), cpu_us=side.cpu_us(),
+            )  # fmt: skip
+        for label, base, cand, limit in results:
+            add_pair(table, label, base, cand, limit)
+
+    asyncio.run(body())
+
+
+def aio_cell(table: Table, emulator: tuple[str, int], cycles: int) -> None:
+    """The cell of :func:`cell` (99 part IDs, full cycles, per-command) from one loop."""
+    from mmkuka import load_config
+    from mmkuka.aio import AsyncClient, AsyncKrlSession
+
+    config = load_config(XML_NAME, config_dir=config_dir())
+    latencies: list[list[int]] = [[] for _ in range(PARTS + 1)]
+    errors: list[str] = []
+    done_cycles = [0] * (PARTS + 1)
+    limit_s = 60.0 + cycles * 12 * CELL_TIME_OUT
+
+    async def robot(part: int) -> None:
+        made = AsyncClient(config, host=emulator[0], port=emulator[1], timeout=CELL_TIME_OUT)
+        session = AsyncKrlSession(made, alive_flag=ALIVE_FLAG, recv_flag=RECV_FLAG,
+                                  time_out=CELL_TIME_OUT)  # fmt: skip
+        lat, clock = latencies[part], time.perf_counter_ns
+        try:
+            for n in range(cycles):
+                start = clock()
+                _, status = await session.MSR_Start_Measure(part, "bench", f"P{part}C{n}", 1)
+                lat.append(clock() - start)
+                if status != 8100:
+                    errors.append(f"part {part} 801 -> {status} ({session.last_error})")
+                for feature in range(1, FEATURES + 1):
+                    start = clock()
+                    status = await session.MSR_Measure_Feature(part, feature)
+                    lat.append(clock() - start)
+                    if status != 8101:
+                        errors.append(f"part {part} 802 -> {status} ({session.last_error})")
+                start = clock()
+                _, _, status = await session.MSR_End_Measure(part)
+                lat.append(clock() - start)
+                if status != 8102:
+                    errors.append(f"part {part} 803 -> {status} ({session.last_error})")
+                done_cycles[part] += 1
+        except Exception as exc:
+            errors.append(f"part {part}: {type(exc).__name__}: {exc}")
+        finally:
+            await session.close()
+
+    async def body() -> float:
+        start = time.perf_counter()
+        await asyncio.wait_for(
+            asyncio.gather(*(robot(part) for part in range(1, PARTS + 1))), limit_s
+        )
+        return time.perf_counter() - start
+
+    wall = asyncio.run(body())
+    cell_row(table, f"cell {PARTS} parts × {cycles} cycles, one asyncio loop", latencies,
+             errors, sum(done_cycles), wall, cycles)  # fmt: skip
 
 
 def rss() -> int:
@@ -805,10 +1042,14 @@ def run_all(args: argparse.Namespace, table: Table, server_cpus: set[int] | None
         section(table, "KRL / Client vs baseline")(
             lambda: layer_pairs(table, minimal.address, calls, budget)
         )
+        section(table, "asyncio: AsyncClient / KRL vs the asyncio baseline")(
+            lambda: aio_pairs(table, minimal.address, calls, budget)
+        )
         section(table, "emulator vs minimal server")(
             lambda: emulator_pairs(table, minimal, emulator, calls, budget)
         )
         section(table, "cell")(lambda: cell(table, emulator.address, cycles))
+        section(table, "cell, asyncio")(lambda: aio_cell(table, emulator.address, cycles))
         section(table, "RSS")(lambda: memory(table, minimal.address, small, large))
 
 
@@ -827,7 +1068,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     elapsed = time.monotonic() - began
     info["load_after"] = [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else []
-    order = ["baseline", "KRL", "Client", "emulator", "cell", "import", "MM_Init", "RSS"]
+    order = ["baseline", "KRL", "Client", "aio", "emulator", "cell", "import", "MM_Init", "RSS"]
     table.rows.sort(key=lambda r: next((i for i, p in enumerate(order)
                                         if str(r["row"]).startswith(p)), len(order)))  # fmt: skip
     calls = args.iterations or (1000 if args.quick else 5000)

@@ -231,7 +231,12 @@ class AsyncClient(ClientCore):
         return reply.outputs
 
     async def _call(self, routine: str, *values: object) -> Mapping[str, FieldValue]:
-        return await self.call(routine, COMMANDS[routine].bind(values))
+        # :meth:`call` with the IN parameters in the routine's order, one await shorter.
+        args = COMMANDS[routine].bind(values)
+        reply = await self.request(routine, args)
+        if not reply.ok:
+            raise MsrError(routine, reply.status, key_args(args))
+        return reply.outputs
 
     # -- the six measurement commands ---------------------------------------------
 

@@ -14,8 +14,9 @@ The guarantees are the sync transport's:
   own deadline.
 * A routine's deadline is fixed when it is called (a ``time.monotonic()`` value, as
   in the sync API); waiting for the lock, connecting (within ``connect_timeout``),
-  sending and receiving all spend it. One timer (:func:`asyncio.timeout_at`) bounds
-  the whole routine; when it fires, the error names what was being waited for.
+  sending and receiving all spend it. One timer per routine bounds it all (what
+  :func:`asyncio.timeout_at` does, armed once); when it fires, the error names what
+  was being waited for.
 * Connect attempts are retried (tenacity) only on refused/reset/unreachable, never
   once connected: a request is never sent twice.
 * Cancellation (``asyncio.timeout``, ``task.cancel()``) at any await point closes the
@@ -34,7 +35,6 @@ import socket
 import sys
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any
 
 import tenacity
 
@@ -44,58 +44,13 @@ from mmkuka.protocol.codec import Reply, Request
 
 __all__ = ["AsyncLink", "AsyncTransport"]
 
-if sys.version_info >= (3, 11):
-    from asyncio import Timeout, timeout_at
-else:  # pragma: no cover - exercised by the Python 3.10 run of the suite
 
-    class Timeout:
-        """:class:`asyncio.Timeout` for Python 3.10 (``expired``, ``reschedule``).
-
-        Without ``Task.uncancel`` a cancel from outside that lands in the same loop
-        step as the deadline is taken for the deadline.
-        """
-
-        def __init__(self, when: float) -> None:
-            self._when = when
-            self._handle: asyncio.TimerHandle | None = None
-            self._task: asyncio.Task[Any] | None = None
-            self._expired = False
-
-        async def __aenter__(self) -> Timeout:
-            self._task = asyncio.current_task()
-            self.reschedule(self._when)
-            return self
-
-        async def __aexit__(self, exc_type: object, exc: object, tb: object) -> None:
-            if self._handle is not None:
-                self._handle.cancel()
-                self._handle = None
-            if self._expired and exc_type is asyncio.CancelledError:
-                raise TimeoutError
-
-        def _on_timeout(self) -> None:
-            assert self._task is not None
-            self._expired = True
-            self._handle = None
-            self._task.cancel()
-
-        def reschedule(self, when: float) -> None:
-            if self._expired:
-                raise RuntimeError("cannot reschedule an expired timeout")
-            if self._handle is not None:
-                self._handle.cancel()
-            self._handle = asyncio.get_running_loop().call_at(when, self._on_timeout)
-
-        def expired(self) -> bool:
-            return self._expired
-
-    def timeout_at(when: float) -> Timeout:
-        return Timeout(when)
-
-
-def loop_time(loop: asyncio.AbstractEventLoop, deadline: float) -> float:
-    """A ``time.monotonic()`` deadline on ``loop``'s clock (any loop: uvloop too)."""
-    return loop.time() + (deadline - time.monotonic())
+def _said_by_the_os(exc: OSError) -> OSError:
+    """``exc`` with the operating system's words (asyncio says "Connect call failed
+    (address)"; the sync transport says "Connection refused")."""
+    if exc.errno is None or isinstance(exc, _DeadlinePassed):
+        return exc
+    return OSError(exc.errno, os.strerror(exc.errno))
 
 
 class _Phase(enum.Enum):
@@ -106,18 +61,92 @@ class _Phase(enum.Enum):
 
 
 class _Routine:
-    """Where one routine stands, so that its deadline can say what it cut short."""
+    """One routine's deadline timer, and where the routine stands.
 
-    __slots__ = ("attempting", "late", "phase", "refusal", "start")
+    :func:`asyncio.timeout_at`'s job, armed once: at the end of the connect window or
+    at the deadline, whichever comes first; when it fires in a phase whose own limit
+    is later (the connect finished, or has not begun), it moves to that limit instead
+    of cancelling. When it does cancel, :meth:`expired` tells that cancellation from
+    one asked by someone else, and :meth:`error` says what the deadline cut short.
 
-    def __init__(self) -> None:
-        self.phase = _Phase.LOCK
-        self.start = 0.0  # when connecting began
+    Args:
+        loop: the running loop.
+        deadline: the routine's deadline, a ``time.monotonic()`` value.
+        connect_timeout: seconds for connecting (0: none); the window starts when
+            connecting starts, and is first guessed to start now.
+        phase: where the routine starts.
+    """
+
+    __slots__ = (
+        "_cancelling", "_handle", "_loop", "_offset", "_task", "attempting", "connect_limit",
+        "deadline", "fired", "late", "phase", "refusal", "start",
+    )  # fmt: skip
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        deadline: float,
+        connect_timeout: float = 0.0,
+        phase: _Phase = _Phase.LOCK,
+    ) -> None:
+        now = time.monotonic()
+        self._loop = loop
+        self._offset = loop.time() - now  # monotonic -> loop clock (any loop: uvloop too)
+        task = asyncio.current_task()
+        assert task is not None, "a routine runs in an asyncio task"
+        self._task = task
+        self._cancelling = 0  # cancellations asked before this routine began (3.11+)
+        if sys.version_info >= (3, 11):
+            self._cancelling = task.cancelling()
+        self.deadline = deadline
+        self.connect_limit = deadline
+        self.phase = phase
+        self.start = now  # when connecting began
         self.attempting = False  # a connect attempt is in flight (not a retry wait)
         self.refusal: OSError | None = None  # the last refused attempt
         self.late: CommunicationError | None = None  # built before the link closed
+        self.fired = False
+        first = min(deadline, now + connect_timeout) if connect_timeout > 0 else deadline
+        self._handle: asyncio.TimerHandle | None = loop.call_at(first + self._offset, self._fire)
 
-    def expired(self, endpoint: Transport) -> CommunicationError:
+    def _fire(self) -> None:
+        limit = self.connect_limit if self.phase is _Phase.CONNECT else self.deadline
+        if time.monotonic() < limit:  # this phase's own limit is later: wait for it
+            self._handle = self._loop.call_at(limit + self._offset, self._fire)
+            return
+        self._handle = None
+        self.fired = True
+        self._task.cancel()
+
+    def connecting(self, limit: float) -> None:
+        """Connecting starts now; its window ends at ``limit`` (monotonic)."""
+        self.phase = _Phase.CONNECT
+        self.start = time.monotonic()
+        self.connect_limit = limit
+        handle = self._handle
+        if handle is not None and limit + self._offset < handle.when():
+            handle.cancel()
+            self._handle = self._loop.call_at(limit + self._offset, self._fire)
+
+    def done(self) -> None:
+        """The routine ended: drop the timer."""
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+
+    def expired(self) -> bool:
+        """True if the CancelledError being handled is this routine's deadline.
+
+        A cancellation asked from outside as well is left to go on (as
+        :func:`asyncio.timeout` does, on Python 3.11+).
+        """
+        if not self.fired:
+            return False
+        if sys.version_info >= (3, 11):
+            return self._task.uncancel() <= self._cancelling
+        return True  # 3.10 counts no cancellations: one from outside now is taken as ours
+
+    def error(self, endpoint: Transport) -> CommunicationError:
         """The error for this routine's deadline passing where it stood."""
         if self.late is not None:
             return self.late
@@ -149,19 +178,15 @@ class AsyncLink(Link):
             RemoteProtocolError: the reply (or something before it) breaks the protocol.
             CommunicationError: send or receive failed, or the peer closed first.
         """
-        routine = _Routine()
-        scope = timeout_at(loop_time(asyncio.get_running_loop(), deadline))
+        routine = _Routine(asyncio.get_running_loop(), deadline, phase=_Phase.SEND)
         try:
-            async with scope:
-                try:
-                    return await self.run(request, routine)
-                except asyncio.CancelledError:
-                    routine.late = self.cut_short(routine)
-                    raise
-        except TimeoutError:
-            if not scope.expired():
-                raise
-            raise routine.expired(self._transport) from None
+            return await self.run(request, routine)
+        except asyncio.CancelledError:
+            if routine.expired():
+                raise (self.cut_short(routine) or routine.error(self._transport)) from None
+            raise
+        finally:
+            routine.done()
 
     async def run(self, request: Request, routine: _Routine) -> Reply:
         """Send ``request`` and read its reply; the caller's timer bounds it."""
@@ -225,38 +250,27 @@ class AsyncTransport:
         literal = self.endpoint._literal
         routine.attempting = True  # the deadline now cuts an attempt, not a retry wait
         try:
-            if literal is not None:
-                sock = await self._connect_to(loop, literal[0], literal[1])
+            if literal is not None:  # an IP address: no resolver (the hot path)
+                sock = socket.socket(literal[0], socket.SOCK_STREAM)
+                try:
+                    sock.setblocking(False)
+                    await loop.sock_connect(sock, literal[1])
+                except BaseException:
+                    sock.close()
+                    raise
             else:
                 sock = await self._connect_by_name(loop)
-        except OSError:
+        except OSError as exc:
             routine.attempting = False
-            raise
+            said = _said_by_the_os(exc)
+            if said is exc:
+                raise
+            raise said from exc
         routine.attempting = False
         try:  # noqa: SIM105 - once per connection; cheaper than contextlib.suppress
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         except OSError:  # not every socket family has it; it only costs latency
             pass
-        return sock
-
-    @staticmethod
-    async def _connect_to(
-        loop: asyncio.AbstractEventLoop, family: int, address: Any, kind: int = 0, proto: int = 0
-    ) -> socket.socket:
-        sock = socket.socket(family, kind or socket.SOCK_STREAM, proto)
-        try:
-            sock.setblocking(False)
-            await loop.sock_connect(sock, address)
-        except OSError as exc:
-            sock.close()
-            if exc.errno is None:
-                raise
-            # asyncio says "Connect call failed (address)"; say what the OS said, as the
-            # sync transport does ("Connection refused").
-            raise OSError(exc.errno, os.strerror(exc.errno)) from exc
-        except BaseException:
-            sock.close()
-            raise
         return sock
 
     async def _connect_by_name(self, loop: asyncio.AbstractEventLoop) -> socket.socket:
@@ -268,36 +282,34 @@ class AsyncTransport:
             raise OSError(errno.EINVAL, f"bad host name {endpoint.host[:40]!r}: {exc}") from exc
         last = OSError(errno.EADDRNOTAVAIL, f"{endpoint.host!r} has no address")
         for family, kind, proto, _, address in infos:
+            sock = socket.socket(family, kind, proto)
             try:
-                return await self._connect_to(loop, family, address, kind, proto)
+                sock.setblocking(False)
+                await loop.sock_connect(sock, address)
             except OSError as exc:
+                sock.close()
                 last = exc
+                continue
+            except BaseException:
+                sock.close()
+                raise
+            return sock
         raise last
 
-    async def _connect(self, deadline: float, scope: Timeout, routine: _Routine) -> socket.socket:
+    async def _connect(self, deadline: float, routine: _Routine) -> socket.socket:
         """Connect (retrying refusals) before ``min(now + connect_timeout, deadline)``.
-
-        The routine's timer is moved to the connect window's end while connecting.
 
         Raises:
             ConnectTimeout: no connection before the deadline.
             ConnectError: the last attempt failed (refused, unreachable, ...).
         """
-        endpoint = self.endpoint
-        routine.phase = _Phase.CONNECT
-        routine.start = start = time.monotonic()
-        timeout = endpoint.connect_timeout
-        limit = deadline if timeout <= 0 else min(deadline, start + timeout)
-        loop = asyncio.get_running_loop()
-        if limit < deadline:
-            scope.reschedule(loop_time(loop, limit))
+        timeout = self.endpoint.connect_timeout
+        limit = deadline if timeout <= 0 else min(deadline, time.monotonic() + timeout)
+        routine.connecting(limit)
         try:
-            sock = await self._connect_once(limit, routine)
+            return await self._connect_once(limit, routine)
         except OSError as first:
-            sock = await self._retry(first, limit, routine)
-        if limit < deadline:
-            scope.reschedule(loop_time(loop, deadline))
-        return sock
+            return await self._retry(first, limit, routine)
 
     async def _retry(self, first: OSError, limit: float, routine: _Routine) -> socket.socket:
         endpoint = self.endpoint
@@ -318,7 +330,7 @@ class AsyncTransport:
 
     # -- exchanges ------------------------------------------------------------------
 
-    async def _open(self, deadline: float, scope: Timeout, routine: _Routine) -> AsyncLink:
+    async def _open(self, deadline: float, routine: _Routine) -> AsyncLink:
         """Take the lock, then a link (the persistent one if healthy, else a new one).
 
         The lock is released again if no link could be had.
@@ -331,7 +343,7 @@ class AsyncTransport:
                     return link
                 log.info("persistent connection to %s is stale; reconnecting", link.peer)
                 link.close()
-            return AsyncLink(self.endpoint, await self._connect(deadline, scope, routine))
+            return AsyncLink(self.endpoint, await self._connect(deadline, routine))
         except BaseException:
             self._lock.release()
             raise
@@ -360,22 +372,22 @@ class AsyncTransport:
             RemoteProtocolError: the reply breaks the protocol.
             asyncio.CancelledError: the task was cancelled (the connection is closed).
         """
-        routine = _Routine()
-        scope = timeout_at(loop_time(asyncio.get_running_loop(), deadline))
+        routine = _Routine(asyncio.get_running_loop(), deadline, self.endpoint.connect_timeout)
         try:
-            async with scope:
-                link = await self._open(deadline, scope, routine)
-                try:
-                    reply = await link.run(request, routine)
-                except BaseException as exc:
-                    if isinstance(exc, asyncio.CancelledError):
-                        routine.late = link.cut_short(routine)
-                    self._release(link, False)
-                    raise
-        except TimeoutError:
-            if not scope.expired():
+            link = await self._open(deadline, routine)
+            try:
+                reply = await link.run(request, routine)
+            except BaseException as exc:
+                if isinstance(exc, asyncio.CancelledError):
+                    routine.late = link.cut_short(routine)
+                self._release(link, False)
                 raise
-            raise routine.expired(self.endpoint) from None
+        except asyncio.CancelledError:
+            if routine.expired():
+                raise routine.error(self.endpoint) from None
+            raise
+        finally:
+            routine.done()
         self._release(link, True)
         return reply
 
@@ -391,15 +403,15 @@ class AsyncTransport:
             ReplyTimeout: the deadline passed while waiting for another routine.
             ConnectError: no connection could be made (ConnectTimeout: in time).
         """
-        routine = _Routine()
-        scope = timeout_at(loop_time(asyncio.get_running_loop(), deadline))
+        routine = _Routine(asyncio.get_running_loop(), deadline, self.endpoint.connect_timeout)
         try:
-            async with scope:
-                link = await self._open(deadline, scope, routine)
-        except TimeoutError:
-            if not scope.expired():
-                raise
-            raise routine.expired(self.endpoint) from None
+            link = await self._open(deadline, routine)
+        except asyncio.CancelledError:
+            if routine.expired():
+                raise routine.error(self.endpoint) from None
+            raise
+        finally:
+            routine.done()
         ok = False
         try:
             yield link

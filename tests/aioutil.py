@@ -180,3 +180,16 @@ def cell_99() -> Any:
         for part in range(1, PARTS + 1)
     }
     return cell_from_mapping({"name": "aio-99-parts", "parts": parts}, source="<aio 99 parts>")
+
+
+async def server_idle(server: Any, within: float = 10.0) -> None:
+    """Wait (bounded, without a thread) until a ScriptedServer's handlers have finished."""
+    end = time.monotonic() + within
+    while True:
+        try:
+            server.wait_idle(0.001)
+            return
+        except TimeoutError:
+            if time.monotonic() >= end:
+                raise
+            await asyncio.sleep(0.005)

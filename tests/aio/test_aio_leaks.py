@@ -14,7 +14,7 @@ import time
 from typing import Any
 
 import pytest
-from aioutil import CancelAt, async_session, fds_back_to, run, stray_tasks
+from aioutil import CancelAt, async_session, fds_back_to, run, server_idle, stray_tasks
 from leakutil import FAST_SCRIPTS, usage
 from scripted_server import ReadLine, ScriptedServer, Send, Serve, Silence, full_backlog
 
@@ -82,7 +82,7 @@ def test_no_leaks_after_5000_calls(monkeypatch: pytest.MonkeyPatch) -> None:
                     out = await call
                 status = out if isinstance(out, int) else out[-1]
                 tally[str(status)] += 1
-            await asyncio.to_thread(fast_server.wait_idle)
+            await server_idle(fast_server)
 
         async def run_slow(each: int) -> None:
             async def worker(session: Any) -> None:
@@ -91,9 +91,9 @@ def test_no_leaks_after_5000_calls(monkeypatch: pytest.MonkeyPatch) -> None:
 
             await asyncio.gather(*(worker(s) for s in slow))
             for server in (fast_server, *slow_servers):
-                await asyncio.to_thread(server.wait_idle)
+                await server_idle(server)
             await persistent.close()
-            await asyncio.to_thread(serving.wait_idle)
+            await server_idle(serving)
 
         async def body() -> tuple[Any, Any, float]:
             await run_fast(500)  # warm-up: imports, caches, allocator pools
