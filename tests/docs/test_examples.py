@@ -207,6 +207,22 @@ IN_PROCESS: list[tuple[str, tuple[str, ...], int, list[str]]] = [
         ],
     ),
     (
+        "async_cell.py",
+        (),
+        0,
+        [
+            "MSR_SW_PROJ(4, 1) -> MSR_Status 8105",
+            "part  Piece_Name  Piece_SN  Judge  Failed_Count[1..3]  MSR_Status  seconds",
+            "   4  door        D0001         1  [0, 0, 0]                 8102",
+            "   5  hood        H0001         0  [1, 0, 0]                 8102",
+            "   6  fender      F0001         1  [0, 0, 0]                 8102",
+            "calibration: TOP_Status 7101 (calibration pose delivered / calibration finished) "
+            "after 12 point(s), 13 move(s) of the async robot",
+            "4 robots on one event loop:",
+            "emulator: parts [4, 5, 6] judged; 27 requests on 15 connections",
+        ],
+    ),
+    (
         "calibration.py",
         ("--wait", "0"),
         0,
@@ -292,6 +308,12 @@ def test_examples_against_a_running_server(server: Emulator) -> None:
     done = run("multi_robot.py", *where)
     assert done.returncode == 0, done.stdout + done.stderr
     assert {r.part_id for r in server.history} >= {4, 5, 6}
+
+    done = run("async_cell.py", *where)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "calibration: TOP_Status 7101" in done.stdout
+    assert_in_order(done.stdout, ["[robot 4] MSR_End_Measure(4) -> Judge 1", "4 robots on one"])
+    assert "in-process" not in done.stdout
 
     done = run("error_handling.py", *where)
     assert done.returncode == 0, done.stdout + done.stderr
