@@ -33,6 +33,7 @@ from mmkuka._calibration import (
     calibration_steps,
     checked_position,
     move_failed,
+    next_step,
     plan_calibration,
 )
 from mmkuka._client import (
@@ -156,14 +157,10 @@ async def run_calibration_async(
         Settle: settle,
     }  # fmt: skip
     steps = calibration_steps(codec, plan, peer=link.peer, progress=progress)
-    answer: object = None
-    while True:
-        try:
-            op = steps.send(answer)
-        except StopIteration as done:
-            result: CalibrationResult = done.value
-            return result
-        answer = await perform[type(op)](op)
+    op = next_step(steps, None)
+    while not isinstance(op, CalibrationResult):
+        op = next_step(steps, await perform[type(op)](op))
+    return op
 
 
 class AsyncClient(ClientCore):

@@ -35,11 +35,12 @@ import socket
 import sys
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import NoReturn
 
 import tenacity
 
 from mmkuka._errors import CommunicationError, ReplyTimeout
-from mmkuka._transport import Link, Transport, _DeadlinePassed, _retryable, log
+from mmkuka._transport import Link, Transport, _DeadlinePassed, _retryable, kept
 from mmkuka.protocol.codec import Reply, Request
 
 __all__ = ["AsyncLink", "AsyncTransport"]
@@ -146,6 +147,13 @@ class _Routine:
             return self._task.uncancel() <= self._cancelling
         return True  # 3.10 counts no cancellations: one from outside now is taken as ours
 
+    def reraise(self, endpoint: Transport) -> NoReturn:
+        """In an ``except CancelledError`` block: raise the deadline's error if the
+        cancellation was this routine's deadline, else let the cancellation go on."""
+        if self.expired():
+            raise self.error(endpoint) from None
+        raise
+
     def error(self, endpoint: Transport) -> CommunicationError:
         """The error for this routine's deadline passing where it stood."""
         if self.late is not None:
@@ -182,9 +190,8 @@ class AsyncLink(Link):
         try:
             return await self.run(request, routine)
         except asyncio.CancelledError:
-            if routine.expired():
-                raise (self.cut_short(routine) or routine.error(self._transport)) from None
-            raise
+            routine.late = self.cut_short(routine)
+            routine.reraise(self._transport)
         finally:
             routine.done()
 
@@ -338,12 +345,7 @@ class AsyncTransport:
         await self._lock.acquire()
         try:
             link, self._link = self._link, None
-            if link is not None:
-                if link.reusable():
-                    return link
-                log.info("persistent connection to %s is stale; reconnecting", link.peer)
-                link.close()
-            return AsyncLink(self.endpoint, await self._connect(deadline, routine))
+            return kept(link) or AsyncLink(self.endpoint, await self._connect(deadline, routine))
         except BaseException:
             self._lock.release()
             raise
@@ -383,9 +385,7 @@ class AsyncTransport:
                 self._release(link, False)
                 raise
         except asyncio.CancelledError:
-            if routine.expired():
-                raise routine.error(self.endpoint) from None
-            raise
+            routine.reraise(self.endpoint)
         finally:
             routine.done()
         self._release(link, True)
@@ -407,9 +407,7 @@ class AsyncTransport:
         try:
             link = await self._open(deadline, routine)
         except asyncio.CancelledError:
-            if routine.expired():
-                raise routine.error(self.endpoint) from None
-            raise
+            routine.reraise(self.endpoint)
         finally:
             routine.done()
         ok = False

@@ -98,6 +98,7 @@ __all__ = [
     "check_calibration_args",
     "check_calibration_profile",
     "checked_position",
+    "next_step",
     "plan_calibration",
     "robot_position",
     "run_calibration",
@@ -786,11 +787,18 @@ def run_calibration(
         Settle: lambda op: do_sleep(op.seconds),
     }
     steps = calibration_steps(codec, plan, peer=link.peer, progress=progress)
-    answer: object = None
-    while True:
-        try:
-            op = steps.send(answer)
-        except StopIteration as done:
-            result: CalibrationResult = done.value
-            return result
-        answer = perform[type(op)](op)
+    op = next_step(steps, None)
+    while not isinstance(op, CalibrationResult):
+        op = next_step(steps, perform[type(op)](op))
+    return op
+
+
+def next_step(
+    steps: Generator[CalibrationOp, Any, CalibrationResult], answer: object
+) -> CalibrationOp | CalibrationResult:
+    """Give :func:`calibration_steps` the answer to its last op; its next op, or the result."""
+    try:
+        return steps.send(answer)
+    except StopIteration as done:
+        result: CalibrationResult = done.value
+        return result

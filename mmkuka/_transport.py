@@ -29,7 +29,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar, Protocol, TypeVar
 
 import attrs
 import tenacity
@@ -383,6 +383,20 @@ class Link:
             transport._closed(self)
 
 
+_L = TypeVar("_L", bound=Link)
+
+
+def kept(link: _L | None) -> _L | None:
+    """A persistent ``link`` if it can carry another request now; a stale one is closed."""
+    if link is None:
+        return None
+    if link.reusable():
+        return link
+    log.info("persistent connection to %s is stale; reconnecting", link.peer)
+    link.close()
+    return None
+
+
 class Transport:
     """Opens links to one server and runs request/reply exchanges over them.
 
@@ -619,12 +633,7 @@ class Transport:
 
     def _take_link(self, deadline: float) -> Link:
         link, self._link = self._link, None
-        if link is not None:
-            if link.reusable():
-                return link
-            log.info("persistent connection to %s is stale; reconnecting", self.peer)
-            link.close()
-        return Link(self, self._connect(deadline))
+        return kept(link) or Link(self, self._connect(deadline))
 
     def exchange(self, request: Request, deadline: float) -> Reply:
         """Send one request and return its reply, before ``deadline``.
