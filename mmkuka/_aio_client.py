@@ -18,6 +18,7 @@ from mmkuka._aio_transport import AsyncLink, AsyncTransport
 from mmkuka._calibration import (
     DEFAULT_MAX_POINTS,
     CalibrationOp,
+    CalibrationPlan,
     CalibrationPoint,
     CalibrationResult,
     CalibrationStep,
@@ -34,7 +35,6 @@ from mmkuka._calibration import (
     checked_position,
     move_failed,
     next_step,
-    plan_calibration,
 )
 from mmkuka._client import (
     ClientCore,
@@ -53,7 +53,7 @@ from mmkuka.protocol._framing import PADDING
 from mmkuka.protocol.codec import Reply, WireCodec
 from mmkuka.protocol.profile import COMMANDS
 
-__all__ = ["AsyncClient", "AsyncRobotMotion", "run_calibration_async"]
+__all__ = ["AsyncClient", "AsyncRobotMotion", "drive_calibration_async"]
 
 _T = TypeVar("_T")
 
@@ -109,29 +109,20 @@ async def robot_position_async(robot: AnyRobot) -> tuple[Pose, Joints]:
     return checked_position(pose, await _resolve(robot.current_joints()))
 
 
-async def run_calibration_async(
+async def drive_calibration_async(
     link: AsyncLink,
     codec: WireCodec,
     robot: AnyRobot,
+    plan: CalibrationPlan,
     *,
-    move_type: int,
-    pos_jps: int,
-    wait_time: float,
-    ext: float | None,
-    timeout: float,
-    max_points: int = DEFAULT_MAX_POINTS,
     progress: Callable[[CalibrationStep], None] | None = None,
     sleep: Callable[[float], Awaitable[None]] | None = None,
 ) -> CalibrationResult:
     """Drive :func:`~mmkuka._calibration.calibration_steps` with awaits.
 
-    The asyncio counterpart of :func:`~mmkuka._calibration.run_calibration`, with the
-    same arguments; ``sleep`` is a coroutine function (default :func:`asyncio.sleep`).
+    The asyncio counterpart of :func:`~mmkuka._calibration.drive_calibration`;
+    ``sleep`` is a coroutine function (default :func:`asyncio.sleep`).
     """
-    plan = plan_calibration(
-        codec, move_type=move_type, pos_jps=pos_jps, wait_time=wait_time, ext=ext,
-        timeout=timeout, max_points=max_points,
-    )  # fmt: skip
     do_sleep = sleep if sleep is not None else asyncio.sleep
 
     async def exchange(op: ExchangeRequest) -> Reply:
@@ -295,21 +286,15 @@ class AsyncClient(ClientCore):
         coroutine function (default :func:`asyncio.sleep`); ``progress`` is called
         (not awaited) after every move.
         """
-        seconds = plan_calibration(
-            self.codec, move_type=move_type, pos_jps=pos_jps, wait_time=wait_time, ext=ext,
-            timeout=self.timeout if timeout is None else timeout, max_points=max_points,
-        ).timeout_s  # fmt: skip
+        plan = self._plan_calibration(move_type, pos_jps, wait_time, ext, timeout, max_points)
         await robot_position_async(robot)  # a robot returning the wrong types fails here
-        start = time.monotonic()
         try:
-            async with self.transport.link(deadline or start + seconds) as link:
-                result = await run_calibration_async(
-                    link, self.codec, robot, move_type=move_type, pos_jps=pos_jps,
-                    wait_time=wait_time, ext=ext, timeout=seconds, max_points=max_points,
-                    progress=progress, sleep=sleep,
-                )  # fmt: skip
+            async with self.transport.link(deadline or time.monotonic() + plan.timeout_s) as link:
+                result = await drive_calibration_async(
+                    link, self.codec, robot, plan, progress=progress, sleep=sleep
+                )
         except CommunicationError as exc:
-            name_the_calibration(exc, seconds)
+            name_the_calibration(exc, plan.timeout_s)
             raise
         if not result.ok:
             raise CalibrationFailed(result)

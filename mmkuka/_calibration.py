@@ -98,6 +98,7 @@ __all__ = [
     "check_calibration_args",
     "check_calibration_profile",
     "checked_position",
+    "drive_calibration",
     "next_step",
     "plan_calibration",
     "robot_position",
@@ -778,6 +779,22 @@ def run_calibration(
         codec, move_type=move_type, pos_jps=pos_jps, wait_time=wait_time, ext=ext,
         timeout=timeout, max_points=max_points,
     )  # fmt: skip
+    return drive_calibration(link, codec, robot, plan, progress=progress, sleep=sleep)
+
+
+def drive_calibration(
+    link: Link,
+    codec: WireCodec,
+    robot: RobotMotion,
+    plan: CalibrationPlan,
+    *,
+    progress: Callable[[CalibrationStep], None] | None = None,
+    sleep: Callable[[float], None] | None = None,
+) -> CalibrationResult:
+    """Drive :func:`calibration_steps` on ``link`` with a checked ``plan``.
+
+    Raises as :func:`run_calibration`.
+    """
     do_sleep = sleep if sleep is not None else time.sleep
     perform: dict[type[CalibrationOp], Callable[[Any], object]] = {
         ExchangeRequest: lambda op: link.exchange(op.request, time.monotonic() + plan.timeout_s),

@@ -19,12 +19,13 @@ import attrs
 
 from mmkuka._calibration import (
     DEFAULT_MAX_POINTS,
+    CalibrationPlan,
     CalibrationResult,
     CalibrationStep,
     RobotMotion,
+    drive_calibration,
     plan_calibration,
     robot_position,
-    run_calibration,
 )
 from mmkuka._checks import check_seconds
 from mmkuka._config import DEFAULT_CONFIG_NAME, EkiConfig, load_config
@@ -279,6 +280,21 @@ class ClientCore:
         raw = exc.raw
         name_the_call(exc, routine, deadline - start)
         self._exchanged(routine, request, start, raw.strip(PADDING) if raw else None)
+
+    def _plan_calibration(
+        self,
+        move_type: object,
+        pos_jps: object,
+        wait_time: object,
+        ext: object,
+        timeout: float | None,
+        max_points: object,
+    ) -> CalibrationPlan:
+        """``calibrate``'s checks, before anything is sent (each reply: ``timeout``)."""
+        return plan_calibration(
+            self.codec, move_type=move_type, pos_jps=pos_jps, wait_time=wait_time, ext=ext,
+            timeout=self.timeout if timeout is None else timeout, max_points=max_points,
+        )  # fmt: skip
 
     def _finish_tracer(self) -> None:
         if self.tracer is not None:
@@ -546,21 +562,15 @@ class Client(ClientCore):
                 before connecting).
             CommunicationError: connect/send/receive failed or a reply was late.
         """
-        seconds = plan_calibration(
-            self.codec, move_type=move_type, pos_jps=pos_jps, wait_time=wait_time, ext=ext,
-            timeout=self.timeout if timeout is None else timeout, max_points=max_points,
-        ).timeout_s  # fmt: skip
+        plan = self._plan_calibration(move_type, pos_jps, wait_time, ext, timeout, max_points)
         robot_position(robot)  # a robot class returning the wrong types fails here, unsent
-        start = time.monotonic()
         try:
-            with self.transport.link(deadline or start + seconds) as link:
-                result = run_calibration(
-                    link, self.codec, robot, move_type=move_type, pos_jps=pos_jps,
-                    wait_time=wait_time, ext=ext, timeout=seconds, max_points=max_points,
-                    progress=progress, sleep=sleep,
-                )  # fmt: skip
+            with self.transport.link(deadline or time.monotonic() + plan.timeout_s) as link:
+                result = drive_calibration(
+                    link, self.codec, robot, plan, progress=progress, sleep=sleep
+                )
         except CommunicationError as exc:
-            name_the_calibration(exc, seconds)
+            name_the_calibration(exc, plan.timeout_s)
             raise
         if not result.ok:
             raise CalibrationFailed(result)
