@@ -101,7 +101,8 @@ class AsyncKrlSession(SessionCore):
         self._of_task: weakref.WeakKeyDictionary[asyncio.Task[object], _Outcome] = (
             weakref.WeakKeyDictionary()
         )
-        self._latest = _Outcome()
+        self._latest = _Outcome()  # the slot of the task that used the session last
+        self._latest_task: Callable[[], object] = lambda: None
 
     def _slot(self) -> _Outcome:
         try:
@@ -110,10 +111,12 @@ class AsyncKrlSession(SessionCore):
             task = None
         if task is None:
             return self._latest
+        if self._latest_task() is task:  # the usual case: the same task again
+            return self._latest
         slot = self._of_task.get(task)
         if slot is None:
             slot = self._of_task[task] = _Outcome()
-        self._latest = slot
+        self._latest, self._latest_task = slot, weakref.ref(task)
         return slot
 
     async def _run(self, routine: str, *values: object) -> tuple[int, Mapping[str, FieldValue]]:

@@ -93,7 +93,7 @@ class _Routine:
         now = time.monotonic()
         self._loop = loop
         self._offset = loop.time() - now  # monotonic -> loop clock (any loop: uvloop too)
-        task = asyncio.current_task()
+        task = asyncio.current_task(loop)
         assert task is not None, "a routine runs in an asyncio task"
         self._task = task
         self._cancelling = 0  # cancellations asked before this routine began (3.11+)
