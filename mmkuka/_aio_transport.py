@@ -46,6 +46,11 @@ from mmkuka.protocol.codec import Reply, Request
 __all__ = ["AsyncLink", "AsyncTransport"]
 
 
+# Linux makes a socket non-blocking as it creates it: one system call fewer per connection.
+_NONBLOCK: int = getattr(socket, "SOCK_NONBLOCK", 0)
+_NONBLOCKING_STREAM = socket.SOCK_STREAM | _NONBLOCK
+
+
 def _said_by_the_os(exc: OSError) -> OSError:
     """``exc`` with the operating system's words (asyncio says "Connect call failed
     (address)"; the sync transport says "Connection refused")."""
@@ -79,8 +84,8 @@ class _Routine:
     """
 
     __slots__ = (
-        "_cancelling", "_handle", "_loop", "_offset", "_task", "attempting", "connect_limit",
-        "deadline", "fired", "late", "phase", "refusal", "start",
+        "_cancelling", "_handle", "_offset", "_task", "attempting", "connect_limit",
+        "deadline", "fired", "late", "loop", "phase", "refusal", "start",
     )  # fmt: skip
 
     def __init__(
@@ -91,7 +96,7 @@ class _Routine:
         phase: _Phase = _Phase.LOCK,
     ) -> None:
         now = time.monotonic()
-        self._loop = loop
+        self.loop = loop  # (each get_running_loop() costs a getpid() system call)
         self._offset = loop.time() - now  # monotonic -> loop clock (any loop: uvloop too)
         task = asyncio.current_task(loop)
         assert task is not None, "a routine runs in an asyncio task"
@@ -113,7 +118,7 @@ class _Routine:
     def _fire(self) -> None:
         limit = self.connect_limit if self.phase is _Phase.CONNECT else self.deadline
         if time.monotonic() < limit:  # this phase's own limit is later: wait for it
-            self._handle = self._loop.call_at(limit + self._offset, self._fire)
+            self._handle = self.loop.call_at(limit + self._offset, self._fire)
             return
         self._handle = None
         self.fired = True
@@ -127,7 +132,7 @@ class _Routine:
         handle = self._handle
         if handle is not None and limit + self._offset < handle.when():
             handle.cancel()
-            self._handle = self._loop.call_at(limit + self._offset, self._fire)
+            self._handle = self.loop.call_at(limit + self._offset, self._fire)
 
     def done(self) -> None:
         """The routine ended: drop the timer."""
@@ -202,7 +207,7 @@ class AsyncLink(Link):
             raise CommunicationError(f"connection {self.id} to {self.peer} is closed")
         data = self.conn.send(request)
         self.outgoing(data, request)
-        loop = asyncio.get_running_loop()
+        loop = routine.loop
         routine.phase = _Phase.SEND
         try:
             await loop.sock_sendall(sock, data)
@@ -253,14 +258,15 @@ class AsyncTransport:
     async def _connect_once(self, limit: float, routine: _Routine) -> socket.socket:
         if limit - time.monotonic() <= 0:
             raise _DeadlinePassed("connect deadline passed")
-        loop = asyncio.get_running_loop()
+        loop = routine.loop
         literal = self.endpoint._literal
         routine.attempting = True  # the deadline now cuts an attempt, not a retry wait
         try:
             if literal is not None:  # an IP address: no resolver (the hot path)
-                sock = socket.socket(literal[0], socket.SOCK_STREAM)
+                sock = socket.socket(literal[0], _NONBLOCKING_STREAM)
                 try:
-                    sock.setblocking(False)
+                    if not _NONBLOCK:
+                        sock.setblocking(False)
                     await loop.sock_connect(sock, literal[1])
                 except BaseException:
                     sock.close()

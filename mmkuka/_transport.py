@@ -207,8 +207,10 @@ class Link:
             return False
         try:
             # A non-blocking peek works for any descriptor number (select() does not
-            # past 1023); the next send sets its own timeout again.
-            sock.settimeout(0)
+            # past 1023); the next send sets its own timeout again. (An asyncio
+            # socket is non-blocking already: no fcntl calls for it.)
+            if sock.gettimeout() != 0:
+                sock.settimeout(0)
             sock.recv(1, socket.MSG_PEEK)
         except BlockingIOError:  # nothing to read: the healthy, usual case
             return True
