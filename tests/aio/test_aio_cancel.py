@@ -241,7 +241,7 @@ def test_asyncio_timeout_around_a_routine(make_server: MakeServer) -> None:
     async def body() -> None:
         fds = open_fds()
         start = time.monotonic()
-        with pytest.raises(TimeoutError):
+        with pytest.raises(asyncio.TimeoutError):  # TimeoutError itself from 3.11 on
             await asyncio.wait_for(session.MSR_End_Measure(1), 0.2)
         assert time.monotonic() - start < 1.0
         await assert_clean(session, fds)
