@@ -54,8 +54,8 @@ _NONBLOCKING_STREAM = socket.SOCK_STREAM | _NONBLOCK
 def _said_by_the_os(exc: OSError) -> OSError:
     """``exc`` with the operating system's words (asyncio says "Connect call failed
     (address)"; the sync transport says "Connection refused")."""
-    if exc.errno is None or isinstance(exc, _DeadlinePassed):
-        return exc
+    if exc.errno is None or isinstance(exc, (_DeadlinePassed, socket.gaierror)):
+        return exc  # a resolver error's number is not an errno
     return OSError(exc.errno, os.strerror(exc.errno))
 
 
