@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar, Protocol, TypeVar
 
 import attrs
 import tenacity
@@ -221,8 +221,10 @@ class Link:
             return False
         try:
             # A non-blocking peek works for any descriptor number (select() does not
-            # past 1023); the next send sets its own timeout again.
-            sock.settimeout(0)
+            # past 1023); the next send sets its own timeout again. (An asyncio
+            # socket is non-blocking already: no fcntl calls for it.)
+            if sock.gettimeout() != 0:
+                sock.settimeout(0)
             self._timeout = 0.0
             sock.recv(1, socket.MSG_PEEK)
         except BlockingIOError:  # nothing to read: the healthy, usual case
@@ -271,15 +273,11 @@ class Link:
             self.conn.receive_data(early)
 
     def _exchange(self, data: bytes, request: Request | None, deadline: float) -> Reply:
+        """The blocking I/O loop: send ``data``, then receive until the reply is held."""
         sock = self._sock
         if sock is None:
             raise CommunicationError(f"connection {self.id} to {self.peer} is closed")
-        transport = self._transport
-        if wire_log.isEnabledFor(logging.DEBUG):
-            wire_log.debug("tx %s #%d %r", self.peer, self.id, data)
-        if transport._listening:
-            transport._notify("request", self, request or Request("?", 0, {}, data), data)
-        conn = self.conn
+        self.outgoing(data, request)
         try:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -292,21 +290,15 @@ class Link:
                 self._timeout = remaining
             sock.sendall(data)
         except TimeoutError:
-            conn.send_failed()
+            self.conn.send_failed()
             raise ReplyTimeout(f"send to {self.peer} timed out") from None
         except OSError as exc:
-            conn.send_failed()
+            self.conn.send_failed()
             raise CommunicationError(f"send to {self.peer} failed: {exc}") from exc
-        debug = wire_log.isEnabledFor(logging.DEBUG)
         while True:  # nothing is held after a send: receive first, then look
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                error = ReplyTimeout(
-                    f"no complete reply from {self.peer} before the deadline"
-                    f" ({conn.pending} byte(s) of an unfinished record held)"
-                )
-                error.raw = conn.held()
-                raise error
+                raise self.reply_late()
             try:
                 if not 0 < self._timeout <= remaining + _DEADLINE_SLACK_S:
                     # Only when the socket's own timeout could outlast the deadline (a
@@ -318,27 +310,72 @@ class Link:
                 continue  # the loop re-checks the deadline and raises ReplyTimeout
             except OSError as exc:
                 raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
-            if debug:
-                wire_log.debug("rx %s #%d %r", self.peer, self.id, chunk)
-            try:
-                if not chunk and transport._listening:
-                    transport._notify("eof", self, None, b"")
-                conn.receive_data(chunk)
-                event = conn.next_event()
-            except RemoteProtocolError as exc:
-                if transport._listening:
-                    transport._notify("error", self, exc, exc.raw)
-                raise
-            if event is NEED_DATA:
-                continue
-            if isinstance(event, Reply):
-                if transport._recv_flag is not None and conn.has_record():
-                    # The record is read now; the flag is on only while another waits.
-                    transport.flags._update(transport._recv_flag)  # type: ignore[union-attr]
-                if transport._listening:
-                    transport._notify("reply", self, event, event.raw)
-                return event
-            raise CommunicationError(f"{self.peer} closed the connection before replying")
+            self.incoming(chunk)
+            reply = self.next_reply()
+            if reply is not None:
+                return reply
+
+    # -- the steps of an exchange, shared by the blocking loop and the asyncio one -----
+
+    def outgoing(self, data: bytes, request: Request | None) -> None:
+        """Log and report the bytes of a request about to be sent."""
+        if wire_log.isEnabledFor(logging.DEBUG):
+            wire_log.debug("tx %s #%d %r", self.peer, self.id, data)
+        transport = self._transport
+        if transport._listening:
+            transport._notify("request", self, request or Request("?", 0, {}, data), data)
+
+    def next_reply(self) -> Reply | None:
+        """The reply once a complete one is held; None while more bytes are needed.
+
+        Raises:
+            RemoteProtocolError: what was received breaks the protocol.
+            CommunicationError: the peer closed before replying.
+        """
+        transport = self._transport
+        try:
+            event = self.conn.next_event()
+        except RemoteProtocolError as exc:
+            if transport._listening:
+                transport._notify("error", self, exc, exc.raw)
+            raise
+        if event is NEED_DATA:
+            return None
+        if isinstance(event, Reply):
+            if transport._recv_flag is not None and self.conn.has_record():
+                # The record is read now; the flag is on only while another waits.
+                transport.flags._update(transport._recv_flag)  # type: ignore[union-attr]
+            if transport._listening:
+                transport._notify("reply", self, event, event.raw)
+            return event
+        raise CommunicationError(f"{self.peer} closed the connection before replying")
+
+    def incoming(self, chunk: bytes) -> None:
+        """Hand received bytes to the connection (``b""``: the peer closed).
+
+        Raises:
+            RemoteProtocolError: more than BUFFSIZE bytes without a record end.
+        """
+        if wire_log.isEnabledFor(logging.DEBUG):
+            wire_log.debug("rx %s #%d %r", self.peer, self.id, chunk)
+        transport = self._transport
+        if not chunk and transport._listening:
+            transport._notify("eof", self, None, b"")
+        try:
+            self.conn.receive_data(chunk)
+        except RemoteProtocolError as exc:
+            if transport._listening:
+                transport._notify("error", self, exc, exc.raw)
+            raise
+
+    def reply_late(self) -> ReplyTimeout:
+        """The error for a reply not complete at the deadline (``raw``: the bytes held)."""
+        error = ReplyTimeout(
+            f"no complete reply from {self.peer} before the deadline"
+            f" ({self.conn.pending} byte(s) of an unfinished record held)"
+        )
+        error.raw = self.conn.held()
+        return error
 
     def close(self) -> None:
         """Close the socket and drop the flags; idempotent.
@@ -363,6 +400,20 @@ class Link:
             sock.close()
         finally:
             transport._closed(self)
+
+
+_L = TypeVar("_L", bound=Link)
+
+
+def kept(link: _L | None) -> _L | None:
+    """A persistent ``link`` if it can carry another request now; a stale one is closed."""
+    if link is None:
+        return None
+    if link.reusable():
+        return link
+    log.info("persistent connection to %s is stale; reconnecting", link.peer)
+    link.close()
+    return None
 
 
 class Transport:
@@ -511,37 +562,46 @@ class Transport:
         except OSError as exc:
             first = exc
         if _retryable(first):
-            policy = self.connect_policy
-            backoff = tenacity.wait_exponential(
-                multiplier=policy.first_wait_s, max=policy.max_wait_s
-            ) + tenacity.wait_random(0, policy.jitter_s)
-
-            def wait(state: tenacity.RetryCallState) -> float:
-                # Never sleep past the connect window: the last attempt comes at its end.
-                return min(backoff(state), max(0.0, limit - time.monotonic()))
-
-            retrying = tenacity.Retrying(
-                stop=tenacity.stop_after_delay(max(0.0, limit - time.monotonic())),
-                wait=wait,
-                retry=tenacity.retry_if_exception(_retryable),
-                sleep=self._sleep,
-                before_sleep=tenacity.before_sleep_log(log, logging.DEBUG),
-                reraise=True,
-            )
+            retrying = tenacity.Retrying(sleep=self._sleep, **self.retry_options(limit))
             try:
                 return retrying(self._connect_once, limit)
             except _DeadlinePassed:
                 pass  # time ran out between refusals: report the refusal, not a timeout
             except OSError as exc:
                 first = exc
+        raise self.connect_failed(first, start) from (
+            None if isinstance(first, TimeoutError) else first
+        )
+
+    def retry_options(self, limit: float) -> dict[str, Any]:
+        """The tenacity options for retrying a refused connect until ``limit``.
+
+        Retries only what :func:`_retryable` allows, with :attr:`connect_policy`'s
+        waits, never sleeping past the connect window (the last attempt comes at its
+        end); the last error is re-raised as it is.
+        """
+        policy = self.connect_policy
+        backoff = tenacity.wait_exponential(
+            multiplier=policy.first_wait_s, max=policy.max_wait_s
+        ) + tenacity.wait_random(0, policy.jitter_s)
+
+        def wait(state: tenacity.RetryCallState) -> float:
+            return min(backoff(state), max(0.0, limit - time.monotonic()))
+
+        return {
+            "stop": tenacity.stop_after_delay(max(0.0, limit - time.monotonic())),
+            "wait": wait,
+            "retry": tenacity.retry_if_exception(_retryable),
+            "before_sleep": tenacity.before_sleep_log(log, logging.DEBUG),
+            "reraise": True,
+        }
+
+    def connect_failed(self, first: OSError, start: float) -> ConnectError:
+        """The error for a connect that failed with ``first`` (timed out or refused)."""
         elapsed = time.monotonic() - start
         if isinstance(first, TimeoutError):
-            raise ConnectTimeout(
-                f"connect to {self.peer} timed out after {elapsed:.3f} s"
-            ) from None
-        raise ConnectError(
-            f"connect to {self.peer} failed after {elapsed:.3f} s: {first}"
-        ) from first
+            return ConnectTimeout(f"connect to {self.peer} timed out after {elapsed:.3f} s")
+        return ConnectError(f"connect to {self.peer} failed after {elapsed:.3f} s: {first}")
 
     # -- exchanges ------------------------------------------------------------------
 
@@ -550,10 +610,13 @@ class Transport:
         if not lock.acquire(blocking=False) and not lock.acquire(
             timeout=max(0.0, deadline - time.monotonic())
         ):
-            raise ReplyTimeout(
-                f"another routine on this connection to {self.peer} was still running "
-                "at the deadline"
-            )
+            raise self.busy()
+
+    def busy(self) -> ReplyTimeout:
+        """The error for a routine whose deadline passed while another one ran."""
+        return ReplyTimeout(
+            f"another routine on this connection to {self.peer} was still running at the deadline"
+        )
 
     @contextmanager
     def link(self, deadline: float) -> Iterator[Link]:
@@ -580,12 +643,7 @@ class Transport:
 
     def _take_link(self, deadline: float) -> Link:
         link, self._link = self._link, None
-        if link is not None:
-            if link.reusable():
-                return link
-            log.info("persistent connection to %s is stale; reconnecting", self.peer)
-            link.close()
-        return Link(self, self._connect(deadline))
+        return kept(link) or Link(self, self._connect(deadline))
 
     def _put_back(self, link: Link, healthy: bool) -> None:
         if healthy and self.persistent:
