@@ -273,8 +273,16 @@ class FaultPlan:
         with self._lock:
             return [a.fault for a in self._active]
 
+    @property
+    def armed(self) -> bool:
+        """True if any fault is armed (read without the lock: a fault armed from another
+        thread at this moment applies from the next request)."""
+        return bool(self._active)
+
     def match(self, routine: str | None, part: int | None) -> Fault | None:
         """Return the fault that fires for this request (and count it), or None."""
+        if not self._active:  # the usual case: nothing armed, no lock to take
+            return None
         with self._lock:
             for i, active in enumerate(self._active):
                 fault = active.fault

@@ -1,15 +1,28 @@
-"""The emulator's TCP server: asyncio in a background thread, one coroutine per connection.
+"""The emulator's TCP server: one :class:`asyncio.Protocol` per connection, in a background thread.
 
-Framing, decoding and encoding are the library's own (:class:`~mmkuka.protocol.LineBuffer`,
-:class:`~mmkuka.protocol.WireCodec`), with the same wire profile as the client, so a
-profile override applies to both sides. State lives in a
+Each TCP connection is a :class:`_Link` driving one server-role
+:class:`~mmkuka.protocol.Connection` (the same sans-IO object the robot side uses):
+the connection frames and decodes each request once, :meth:`Emulator._reply_to` turns
+it into reply bytes, and the connection notes the reply sent. The wire profile is the
+client's, so a profile override applies to both sides. State lives in a
 :class:`~mmkuka.emulator._state.CellState`, keyed by part ID and shared by every
-connection.
+connection; it knows nothing of I/O.
 
-Robustness, by construction:
+Fairness and back-pressure, by construction:
 
+* a connection answers at most :data:`SLICE_RECORDS` requests per event-loop turn,
+  then yields (reading paused until its held requests are answered): a client that
+  pipelines thousands of requests delays every other connection by one slice per
+  turn, never by its whole backlog;
+* a client that pipelines without reading its replies is paused: once its unread
+  replies pass the transport's high-water mark (64 KiB), its requests are neither
+  read nor executed until it reads (and it is given up after ``idle_timeout``);
 * each connection holds at most ``buffer_limit`` bytes without a record end (it
-  reads no more than fits); one byte more is logged and that connection is closed;
+  takes no more than fits, plus one chunk read from the socket and held unread);
+  one byte more is logged and that connection is closed.
+
+Robustness:
+
 * a connection that completes no request for ``idle_timeout`` seconds (counted from
   its opening or its last reply) is closed, however many bytes it trickles, and a
   reply the peer does not read within that time is given up;
@@ -18,10 +31,12 @@ Robustness, by construction:
   even when the client is already gone (closed, reset, or not reading): a robot that
   sends 803 and disconnects finds its part in the history. A request cut short by
   the disconnect is not executed;
-* nothing in the event loop blocks on a peer: delays are ``asyncio.sleep``, writes
-  wait on ``drain`` with a timeout, so a slow or hostile client only slows itself;
+* nothing in the event loop blocks on a peer: delays are timers, writes never wait;
 * :attr:`Emulator.exchanges` and the history are bounded (``max_exchanges``,
   ``max_history``); the oldest entries are dropped beyond that.
+
+The event loop is uvloop's when it is installed (``pip install 'mmkuka[fast]'``),
+else the standard library's; ``Emulator(loop="asyncio")`` refuses uvloop.
 """
 
 from __future__ import annotations
@@ -33,15 +48,15 @@ import itertools
 import logging
 import os
 import socket
-import sys
 import threading
 import time
-from collections.abc import Awaitable, Mapping
-from typing import Any, TypeVar
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
+from typing import Any, Final
 
 import attrs
 
-from mmkuka._errors import ProtocolError
+from mmkuka._errors import RemoteProtocolError
 from mmkuka._net import is_loopback
 from mmkuka._status import Status
 from mmkuka._trace import TraceWriter, WireTracer
@@ -51,35 +66,59 @@ from mmkuka.emulator._faults import Fault, FaultPlan
 from mmkuka.emulator._history import HistoryFile
 from mmkuka.emulator._state import PART_ID_PARAM, CellState, PartRecord, TaskView
 from mmkuka.protocol._fields import FieldValue
-from mmkuka.protocol._framing import DEFAULT_EOS, LineBuffer
-from mmkuka.protocol.codec import Request, RequestError, WireCodec
+from mmkuka.protocol._framing import PADDING
+from mmkuka.protocol.codec import Reply, Request, RequestError, WireCodec
+from mmkuka.protocol.connection import NEED_DATA, Connection, ConnectionClosed, Refusal, Role
 from mmkuka.protocol.profile import WireProfile, load_profile
 
-__all__ = ["Emulator", "RecordedExchange", "is_loopback"]
+__all__ = ["EVENT_LOOPS", "SLICE_RECORDS", "Emulator", "RecordedExchange", "is_loopback"]
 
 log = logging.getLogger("mmkuka.emulator.server")
 
+SLICE_RECORDS: Final = 32
+"""Most requests one connection answers per event-loop turn before it yields.
+
+At a few microseconds per request, 20 connections each pipelining without pause hold
+the loop for a few milliseconds per turn; a robot's request waits about one turn.
+"""
+
+EVENT_LOOPS: tuple[str, ...] = ("auto", "asyncio", "uvloop")
+"""``Emulator(loop=...)`` values: ``auto`` takes uvloop when it is installed."""
+
 _CALIB = "MM_Calib"
 _CALIB_PARAMETER_ERROR = int(Status.CALIB_PARAMETER_ERROR)
-_READ_SIZE = 65536
 _OVERSIZE_DEFAULT = 70_000  # over the robot's largest BUFFSIZE (65534)
-_T = TypeVar("_T")
+_MEMO_SIZE = 4096  # distinct request lines (and replies) remembered; then forgotten at once
+_STOP_ROUNDS = 100  # bounded shutdown: loop turns given to connections to close
 
-if sys.version_info >= (3, 11):
 
-    async def _within(awaitable: Awaitable[_T], seconds: float) -> _T:
-        """``asyncio.wait_for``, without the task 3.11's makes at every call.
+def _resolve(host: str, port: int) -> tuple[socket.AddressFamily, tuple[Any, ...]]:
+    # One address only: with port 0, binding every address of a name such as
+    # "localhost" would give each its own random port.
+    infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    family, _, _, _, sockaddr = infos[0]
+    return family, sockaddr
 
-        Three per connection (read, drain, close) were most of the emulator's cost per
-        KUKA-style connection. A deadline already passed keeps ``wait_for`` exactly.
-        """
-        if seconds <= 0:
-            return await asyncio.wait_for(awaitable, seconds)
-        async with asyncio.timeout(seconds):
-            return await awaitable
 
-else:  # pragma: no cover - Python 3.10
-    _within = asyncio.wait_for
+def _loop_factory(choice: str) -> tuple[str, Callable[[], asyncio.AbstractEventLoop]]:
+    """The event loop ``choice`` names: ``(name, factory)``.
+
+    Raises:
+        ValueError: an unknown choice, or ``"uvloop"`` when it is not installed.
+    """
+    if choice not in EVENT_LOOPS:
+        raise ValueError(f"loop={choice!r} must be one of {', '.join(EVENT_LOOPS)}")
+    if choice != "asyncio":
+        try:
+            import uvloop
+        except ImportError:
+            if choice == "uvloop":
+                raise ValueError(
+                    "loop='uvloop': uvloop is not installed (pip install 'mmkuka[fast]')"
+                ) from None
+        else:
+            return "uvloop", uvloop.new_event_loop
+    return "asyncio", asyncio.new_event_loop
 
 
 @attrs.frozen
@@ -110,38 +149,59 @@ class RecordedExchange:
     replied_at: float | None
 
 
-@attrs.define
-class _Conn:
-    id: int
-    peer: str
-    writer: asyncio.StreamWriter
-    # True once a reply could not be delivered: the requests still held are executed
-    # without replies, then the connection ends.
-    gone: bool = False
+class _MemoCodec(WireCodec):
+    """The profile's codec, remembering the requests and replies it made.
 
-
-class _Reader(asyncio.StreamReader):
-    """A StreamReader that hands out the bytes received before a reset, then ends.
-
-    The stock reader raises a reset at the next ``read`` even when it holds bytes
-    the kernel delivered before the reset: a complete 803 sent just before the
-    client vanished would be lost. Here the reset becomes end-of-stream after the
-    held bytes; :attr:`reset` keeps it for the log.
+    A robot repeats the same few lines (``802,1,1`` every cycle), so each distinct
+    request line is decoded once and each distinct reply encoded once; the records
+    kept by :attr:`Emulator.exchanges` then share one bytes object per distinct line.
+    Both memos are bounded (:data:`_MEMO_SIZE`), and forgotten at once when full.
     """
 
-    reset: BaseException | None = None
+    def __init__(self, profile: WireProfile) -> None:
+        super().__init__(profile)
+        self._requests: dict[bytes, tuple[Request, bytes]] = {}
+        self._replies: dict[tuple[Any, ...], Reply] = {}
+        self._success = {r: c.success for r, c in profile.commands.items()}
 
-    def set_exception(self, exc: BaseException) -> None:
-        self.reset = exc
-        self.feed_eof()
+    def decode_request(self, record: bytes, raw: bytes = b"") -> Request:
+        key = raw or record
+        known = self._requests.get(key)
+        if known is not None:
+            return known[0]
+        request = super().decode_request(record, raw)  # RequestError: not remembered
+        if len(self._requests) >= _MEMO_SIZE:
+            self._requests.clear()
+        self._requests[key] = (request, record)
+        return request
 
+    def record_of(self, raw: bytes) -> bytes:
+        """The record (terminator and padding removed) of a request line decoded here."""
+        known = self._requests.get(raw)
+        return known[1] if known is not None else raw.strip(PADDING)
 
-def _resolve(host: str, port: int) -> tuple[socket.AddressFamily, tuple[Any, ...]]:
-    # One address only: with port 0, binding every address of a name such as
-    # "localhost" would give each its own random port.
-    infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
-    family, _, _, _, sockaddr = infos[0]
-    return family, sockaddr
+    def reply_event(self, routine: str, status: int, outputs: Mapping[str, FieldValue]) -> Reply:
+        """The reply event for ``(routine, status, outputs)``, its wire bytes in ``raw``."""
+        key = (routine, status, *outputs.items()) if outputs else (routine, status)
+        known = self._replies.get(key)
+        if known is not None:
+            return known
+        data = self.encode_reply(routine, status, outputs)
+        command = self.profile.commands[routine]
+        ok = status == command.success
+        values = dict(self.zero_outputs(routine))
+        if ok:  # what the wire carries, as a robot decoding it would see it
+            values.update({n: outputs[n] for n in command.reply if n in outputs})
+        reply = Reply(routine, command.code, status, MappingProxyType(values), ok, data)
+        if len(self._replies) >= _MEMO_SIZE:
+            self._replies.clear()
+        self._replies[key] = reply
+        return reply
+
+    def dry_reply(self, routine: str) -> Reply:
+        """A success reply with zero outputs (what a fault mangles when the request
+        was not processed)."""
+        return self.reply_event(routine, self._success[routine], {})
 
 
 class Emulator:
@@ -165,6 +225,9 @@ class Emulator:
         history_file: a JSON Lines file keeping :attr:`history` across restarts:
             loaded here, appended (one line, fsynced) for every closed task before
             the reply is sent, locked while the emulator runs.
+        loop: the event loop: ``"auto"`` (uvloop when installed, else asyncio's),
+            ``"asyncio"`` (the standard library's, even when uvloop is installed) or
+            ``"uvloop"`` (an error when it is not installed). See :attr:`event_loop`.
 
     Use it as a context manager, or call :meth:`start` and :meth:`stop`::
 
@@ -177,7 +240,8 @@ class Emulator:
     Raises:
         ConfigError: the cell, the profile, the cell's calibration table or the
             history file is unusable.
-        ValueError: a bad argument (port, an empty host, a limit below 1).
+        ValueError: a bad argument (port, an empty host, a limit below 1, an unknown
+            event loop or uvloop asked for and not installed).
     """
 
     def __init__(
@@ -194,6 +258,7 @@ class Emulator:
         max_exchanges: int = 100_000,
         max_history: int = 100_000,
         history_file: str | os.PathLike[str] | None = None,
+        loop: str = "auto",
     ) -> None:
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise ValueError(f"port={port!r} must be an integer 0..65535")
@@ -208,9 +273,12 @@ class Emulator:
             raise ValueError(f"idle_timeout={idle_timeout!r} must be > 0 seconds")
         if max_connections < 1 or buffer_limit < 1 or max_exchanges < 1:
             raise ValueError("max_connections, buffer_limit and max_exchanges must be >= 1")
+        self.event_loop, self._new_loop = _loop_factory(loop)
+        """The event loop serving: ``"uvloop"`` or ``"asyncio"``."""
         self.cell = load_cell(cell)
         self.profile = load_profile(profile)
-        self.codec = WireCodec(self.profile)
+        self._memo = _MemoCodec(self.profile)
+        self.codec: WireCodec = self._memo
         self.state = CellState(self.cell, self.profile, max_history=max_history)
         self.history_file: HistoryFile | None = None
         if history_file is not None:
@@ -241,10 +309,15 @@ class Emulator:
         self._stop_event: asyncio.Event | None = None
         self._ready = threading.Event()
         self._failure: BaseException | None = None
-        self._tasks: set[asyncio.Task[Any]] = set()
+        self._links: set[_Link] = set()  # every connection not yet finished with
         self._connections = 0
         self._closing = False
-        self._codes = {r: c.code for r, c in self.profile.commands.items()}
+        # Open connections by idle deadline: a dict keeps insertion order, and a
+        # connection is moved to the end at each reply, so the first one is always
+        # the next to expire and one timer serves them all.
+        self._idle: dict[_Link, float] = {}
+        self._idle_timer: asyncio.TimerHandle | None = None
+        self._delays = dict(self.cell.delays)
 
     def __repr__(self) -> str:
         state = "running" if self.running else "stopped"
@@ -353,7 +426,13 @@ class Emulator:
             if self._writer is not None:
                 self._writer.close()
             raise RuntimeError(f"emulator failed to start: {self._failure}") from self._failure
-        log.info("emulator listening on %s:%d (cell %s)", self._host, self._port, self.cell.source)
+        log.info(
+            "emulator listening on %s:%d (cell %s, %s event loop)",
+            self._host,
+            self._port,
+            self.cell.source,
+            self.event_loop,
+        )
 
     def stop(self, timeout: float = 10.0) -> None:
         """Close every connection and the listening socket, join the thread; idempotent."""
@@ -375,7 +454,7 @@ class Emulator:
         self.stop()
 
     def _run(self, sock: socket.socket) -> None:
-        loop = asyncio.new_event_loop()
+        loop = self._new_loop()
         self._loop = loop
         try:
             loop.run_until_complete(self._main(sock))
@@ -394,18 +473,10 @@ class Emulator:
     async def _main(self, sock: socket.socket) -> None:
         self._stop_event = asyncio.Event()
         loop = asyncio.get_running_loop()
-        # The stream reader's own buffer pauses reading at twice its limit: tie it to
-        # buffer_limit, so a connection holds a bounded amount whatever it sends.
-        limit = max(self.buffer_limit, 4096)
-
-        def protocol() -> asyncio.StreamReaderProtocol:
-            reader = _Reader(limit=limit, loop=loop)
-            return asyncio.StreamReaderProtocol(reader, self._on_client, loop=loop)
-
         # asyncio calls listen(backlog) again (default 100): keep the backlog start() chose,
         # so a burst of connections is not dropped at SYN time.
         server = await loop.create_server(
-            protocol, sock=sock, backlog=min(self.max_connections, socket.SOMAXCONN)
+            lambda: _Link(self), sock=sock, backlog=min(self.max_connections, socket.SOMAXCONN)
         )
         self._ready.set()
         try:
@@ -413,19 +484,19 @@ class Emulator:
         finally:
             server.close()
             self._closing = True
-            # A connection accepted just before close() may not have started its task
-            # yet: let every such task run its first step (it sees _closing and closes
-            # its socket), then cancel what is left. Bounded; one round is the rule.
-            current = asyncio.current_task()
-            for _ in range(100):
+            # A connection accepted just before close() may not have been made yet:
+            # give every one a few turns (it sees _closing and closes), close the
+            # others, and abort what is still open after that. Bounded.
+            for round_ in range(_STOP_ROUNDS):
+                for link in list(self._links):
+                    link.stop(abort=round_ >= _STOP_ROUNDS // 2)
                 for _ in range(3):
                     await asyncio.sleep(0)
-                tasks = [t for t in self._tasks if not t.done()]
-                for task in tasks:
-                    task.cancel()
-                await asyncio.gather(*tasks, return_exceptions=True)
-                if not self._tasks and all(t is current for t in asyncio.all_tasks()):
+                if not self._links:
                     break
+                await asyncio.sleep(0.01)
+            if self._idle_timer is not None:
+                self._idle_timer.cancel()
             await server.wait_closed()
 
     # -- inspection -------------------------------------------------------------------
@@ -536,9 +607,107 @@ class Emulator:
         """Disarm every fault (including those of the cell file)."""
         self.faults.clear()
 
-    # -- connections ------------------------------------------------------------------
+    # -- requests to replies --------------------------------------------------------
 
-    def _trace(self, method: str, *args: Any, **kwargs: Any) -> None:
+    def _reply_to(
+        self,
+        conn: Connection,
+        request: Request | None,
+        error: RequestError | None,
+        process: bool = True,
+    ) -> tuple[Reply | Refusal, bytes]:
+        """Where a decoded request becomes reply bytes: the one place that does it.
+
+        Runs ``request`` through the state machine (or the calibration driver) and
+        has ``conn`` encode the answer; a request that did not decode (``error``) is
+        refused with its echo and status (701: 7001). With ``process`` False (a fault
+        that says so) the state is left alone and the bytes are a success reply with
+        zero outputs, for the fault to mangle.
+
+        Returns:
+            The event sent (a :class:`Reply`, or a :class:`Refusal`) and its bytes.
+        """
+        if error is not None:
+            status = _CALIB_PARAMETER_ERROR if error.routine == _CALIB else error.status
+            refusal = Refusal(error.echo, status)
+            return refusal, conn.send(refusal)
+        assert request is not None
+        routine = request.routine
+        if not process:
+            reply = self._memo.dry_reply(routine)
+        else:
+            outputs: Mapping[str, FieldValue]
+            if routine == _CALIB:
+                with self.state.lock:
+                    status, outputs = self.calibration.handle(request.args)
+            else:
+                status, outputs = self.state.handle(request)
+            reply = self._memo.reply_event(routine, status, outputs)
+        return reply, conn.send(reply)
+
+    def _remember(
+        self,
+        link: _Link,
+        record: bytes,
+        reply: bytes | None,
+        routine: str | None,
+        status: int | None,
+        fault: Fault | None,
+        received_at: float,
+    ) -> None:
+        if link.gone:  # nothing will be written
+            reply = None
+        replied_at = time.time() if reply is not None else None
+        kind = fault.kind if fault else None
+        exchange = RecordedExchange(
+            link.id, link.peer, record, reply, routine, status, kind, received_at, replied_at
+        )
+        with self._exchanges_lock:
+            self._exchanges.append(exchange)
+        if log.isEnabledFor(logging.INFO):
+            tag = f" [fault {fault.kind}]" if fault else ""
+            log.info(
+                "#%d %s: %s -> %s%s",
+                link.id,
+                link.peer,
+                record.decode("latin-1"),
+                reply.strip().decode("latin-1") if reply is not None else "(no reply)",
+                tag,
+            )
+
+    def _mangle(
+        self, fault: Fault, request: Request | None, error: RequestError | None, base: bytes
+    ) -> tuple[bytes, int | None]:
+        """The bytes a sending fault puts on the wire instead of ``base`` (the reply or
+        the dry reply), and the status it answers (``status`` fault), else None."""
+        kind = fault.kind
+        terminator = self.profile.reply_terminator
+        if kind == "partial":
+            body = base[: len(base) - len(terminator)] if base.endswith(terminator) else base
+            size = fault.size if fault.size is not None else body.rfind(b",") + 1
+            return body[: min(size, len(body))], None
+        if kind == "garbage":
+            return fault.data, None
+        code = str(request.code) if request is not None else error.echo if error else "0"
+        if kind == "wrong_echo":
+            echo = fault.echo
+            if echo is None:
+                echo = str(int(code) + 1) if code.isdigit() and len(code) <= 9 else "999"
+            comma = base.find(b",")
+            return echo.encode("ascii") + (base[comma:] if comma != -1 else b"," + base), None
+        if kind == "oversize":
+            size = fault.size if fault.size is not None else _OVERSIZE_DEFAULT
+            head = f"{code},".encode("ascii")
+            fill = max(0, size - len(head) - len(terminator))
+            return head + b"9" * fill + terminator, None
+        # "status"
+        if request is not None:
+            return self.codec.encode_reply(request.routine, fault.status, {}), fault.status
+        return self.codec.encode_error(code, fault.status), fault.status
+
+    # -- the log ----------------------------------------------------------------------
+
+    def _log(self, method: str, *args: Any, **kwargs: Any) -> None:
         tracer = self._tracer
         if tracer is None:
             return
@@ -547,294 +716,526 @@ class Emulator:
         except (OSError, ValueError):  # a full disk must not stop the server
             log.exception("cannot write the emulator log %s", self.log_path)
 
-    async def _on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        if task is not None:
-            self._tasks.add(task)
-        conn_id = next(self._conn_ids)
-        peername = writer.get_extra_info("peername")
-        peer = f"{peername[0]}:{peername[1]}" if isinstance(peername, tuple) else str(peername)
-        self._trace("open", conn_id, peer)
-        note = "closed by the emulator"
+    def _log_reply_bytes(self, link: _Link, routine: str | None, data: bytes, ends: bool) -> None:
+        """Log bytes sent that are not a reply event (a refusal, a fault's mangled
+        reply) as the robot reads them: framed and decoded as the answer to
+        ``routine``; ``ends``: the connection closes after them."""
+        reader = Connection(Role.ROBOT, self.codec, limit=self.buffer_limit, relay=True)
+        reader.expect(routine)
         try:
-            if self._closing:
-                return
-            if self._connections >= self.max_connections:
-                log.warning(
-                    "connection %d from %s refused: %d connections open (the limit)",
-                    conn_id,
-                    peer,
-                    self._connections,
-                )
-                self._trace("event", conn_id, peer, "error", error="too many connections")
-                return
-            self._connections += 1
-            try:
-                log.debug("connection %d from %s", conn_id, peer)
-                note = await self._serve(_Conn(conn_id, peer, writer), reader)
-            finally:
-                self._connections -= 1
-        except asyncio.CancelledError:
-            note = "emulator stopped"
-            if not self._closing:
-                raise
-            # Cancelled by stop(): end normally. A connection task that ends cancelled
-            # makes asyncio's StreamReaderProtocol done-callback (3.11+) call
-            # task.exception() on it, which logs "Exception in callback ...
-            # CancelledError" with a traceback for every open connection.
-            if task is not None and sys.version_info >= (3, 11):
-                task.uncancel()
-        except Exception:
-            # A bug must cost one connection, never the server.
-            log.exception("connection %d from %s failed", conn_id, peer)
-            self._trace("event", conn_id, peer, "error", error="internal error")
-        finally:
-            writer.close()
-            with contextlib.suppress(Exception, asyncio.CancelledError):
-                await _within(writer.wait_closed(), 1.0)
-            self._trace("close", conn_id, peer, note=note)
-            if task is not None:
-                self._tasks.discard(task)
-
-    async def _serve(self, conn: _Conn, reader: asyncio.StreamReader) -> str:
-        """Answer the connection's requests until it ends; returns why (a trace note)."""
-        buffer = LineBuffer(DEFAULT_EOS, self.buffer_limit)
-        # The bytes not yet given to a record, so each record keeps its raw form
-        # (terminator and skipped padding included) for the trace.
-        mirror = bytearray()
-        loop = asyncio.get_running_loop()
-        # A request must be complete within idle_timeout of the opening or the last
-        # reply, however it trickles in: a byte every second is no way to hold a
-        # connection (slowloris).
-        deadline = loop.time() + self.idle_timeout
+            reader.receive_data(data)
+        except RemoteProtocolError as exc:  # over BUFFSIZE without a record end
+            self._log("undecoded", link.id, link.peer, "reply", exc)
+            return
+        if ends:
+            reader.receive_data(b"")
         while True:
-            # Never read more than fits under the limit: a 10 MiB line is refused
-            # after buffer_limit + 1 bytes, and that is all it ever costs.
-            size = min(_READ_SIZE, self.buffer_limit + 1 - buffer.pending)
             try:
-                data = await _within(reader.read(size), deadline - loop.time())
-            except asyncio.TimeoutError:
-                log.info(
-                    "connection %d from %s: no complete request for %.1f s: closed",
-                    conn.id,
-                    conn.peer,
-                    self.idle_timeout,
+                event = reader.next_event()
+            except RemoteProtocolError as exc:
+                self._log("undecoded", link.id, link.peer, "reply", exc)
+                if exc.partial:
+                    return
+                continue
+            if isinstance(event, Reply):
+                self._log("reply", link.id, link.peer, event)
+                continue
+            if reader.pending:  # sent without a record end, the connection goes on
+                held = reader.take_unfinished()
+                cut = RemoteProtocolError(
+                    f"{len(held)} bytes sent without a record end", raw=held, partial=True
                 )
-                self._trace("event", conn.id, conn.peer, "error", error="idle timeout")
-                return "idle timeout"
-            except OSError as exc:
-                return f"reset by the client: {exc}"
-            if not data:
-                if mirror:  # an unfinished last request: the trace marks it partial
-                    self._trace("feed", conn.id, conn.peer, "request", bytes(mirror))
-                reset = reader.reset if isinstance(reader, _Reader) else None
-                if reset is not None:
-                    return f"reset by the client: {reset}"
-                if conn.gone:
-                    return "reply not taken"
-                self._trace("feed", conn.id, conn.peer, "request", b"")
-                self._trace("event", conn.id, conn.peer, "eof", note="client closed its side")
-                with contextlib.suppress(ProtocolError):  # an unfinished last request
-                    buffer.feed_eof()
-                return "client closed"
-            mirror += data
-            try:
-                buffer.feed(data)
-                while (record := buffer.next_record()) is not None:
-                    used = len(mirror) - buffer.pending
-                    raw = bytes(mirror[:used])
-                    del mirror[:used]
-                    if not await self._answer(conn, record, raw):
-                        return "closed by the emulator"
-                    deadline = loop.time() + self.idle_timeout
-            except ProtocolError as exc:
-                log.warning("connection %d from %s closed: %s", conn.id, conn.peer, exc)
-                if mirror:
-                    self._trace("feed", conn.id, conn.peer, "request", bytes(mirror))
-                self._trace("event", conn.id, conn.peer, "error", error=str(exc))
-                return "request over the buffer limit"
+                self._log("undecoded", link.id, link.peer, "reply", cut)
+            return
 
-    def _decode(
-        self, record: bytes
-    ) -> tuple[Request | None, RequestError | None, str | None, int | None]:
-        try:
-            request = self.codec.decode_request(record)
-        except RequestError as exc:
-            return None, exc, exc.routine, None
-        param = PART_ID_PARAM.get(request.routine)
-        part = int(request.args[param]) if param is not None else None
-        return request, None, request.routine, part
+    # -- idle deadlines ---------------------------------------------------------------
 
-    def _process(self, request: Request | None, error: RequestError | None) -> tuple[bytes, int]:
-        """Run the request through the state machine; returns (reply, status)."""
-        if error is not None:
-            if error.routine == _CALIB:
-                # A calibration line that does not decode is a calibration parameter error.
-                return self.codec.encode_reply(
-                    _CALIB, _CALIB_PARAMETER_ERROR
-                ), _CALIB_PARAMETER_ERROR
-            return self.codec.encode_error(error.echo, error.status), error.status
-        assert request is not None
-        outputs: Mapping[str, FieldValue]
-        if request.routine == _CALIB:
-            with self.state.lock:
-                status, outputs = self.calibration.handle(request.args)
-        else:
-            status, outputs = self.state.handle(request)
-        return self.codec.encode_reply(request.routine, status, outputs), status
+    def _watch(self, link: _Link) -> None:
+        """(Re)start ``link``'s idle deadline: it moves to the end of the queue."""
+        idle = self._idle
+        idle.pop(link, None)
+        assert self._loop is not None
+        idle[link] = self._loop.time() + self.idle_timeout
+        if self._idle_timer is None:
+            self._idle_timer = self._loop.call_at(idle[next(iter(idle))], self._expire)
 
-    def _dry_reply(self, routine: str | None, record: bytes) -> bytes:
-        # What a fault mangles when the request was not processed: a success reply
-        # with zero outputs, or the 8002 answer to an undecodable request.
-        if routine is not None:
-            command = self.profile.commands[routine]
-            return self.codec.encode_reply(
-                routine, command.success, self.codec.zero_outputs(routine)
+    def _expire(self) -> None:
+        loop = self._loop
+        assert loop is not None
+        now = loop.time()
+        idle = self._idle
+        due = []
+        while idle:
+            link = next(iter(idle))
+            if idle[link] > now:
+                break
+            del idle[link]
+            due.append(link)
+        self._idle_timer = loop.call_at(idle[next(iter(idle))], self._expire) if idle else None
+        for link in due:
+            link.idle()
+
+
+class _Link(asyncio.Protocol):
+    """One TCP connection: bytes to a server-role :class:`Connection`, its requests to
+    replies (:meth:`Emulator._reply_to`), replies to the transport.
+
+    Requests are answered in order, at most :data:`SLICE_RECORDS` per loop turn; the
+    replies of one slice go out in one write. Reading is paused while requests are
+    held unanswered (more than one slice, a delayed reply, or a client that does not
+    read its replies).
+    """
+
+    __slots__ = (
+        "_backlog",
+        "_closing",
+        "_counted",
+        "_emu",
+        "_eof",
+        "_finished",
+        "_lost",
+        "_next",
+        "_note",
+        "_out",
+        "_read_paused",
+        "_wait",
+        "_write_paused",
+        "conn",
+        "gone",
+        "id",
+        "peer",
+        "transport",
+    )
+
+    def __init__(self, emulator: Emulator) -> None:
+        self._emu = emulator
+        self.conn = Connection(Role.SERVER, emulator.codec, limit=emulator.buffer_limit)
+        self.transport: asyncio.Transport | None = None
+        self.id = 0
+        self.peer = ""
+        self.gone = False  # a reply could not be delivered: the rest are not sent
+        self._backlog = b""  # read from the socket, not yet given to the connection
+        self._out: list[bytes] = []  # replies of the current slice
+        self._next: asyncio.Handle | None = None  # the next slice, scheduled
+        self._wait: asyncio.Task[None] | None = None  # a reply being delayed
+        self._eof = False  # the peer closed its side (or the transport is gone)
+        self._lost = False  # the transport is gone
+        self._closing = False  # this side ends the connection; held requests are dropped
+        self._finished = False
+        self._counted = False  # counts against max_connections
+        self._note: str | None = None  # why it ended (the log's close note)
+        self._read_paused = False
+        self._write_paused = False
+
+    # -- transport callbacks --------------------------------------------------------
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        emu = self._emu
+        self.id = next(emu._conn_ids)
+        peername = transport.get_extra_info("peername")
+        self.peer = f"{peername[0]}:{peername[1]}" if isinstance(peername, tuple) else str(peername)
+        emu._links.add(self)
+        if emu._tracer is not None:
+            emu._log("event", self.id, self.peer, "open")
+        if emu._closing:
+            self._close("emulator stopped")
+            return
+        if emu._connections >= emu.max_connections:
+            log.warning(
+                "connection %d from %s refused: %d connections open (the limit)",
+                self.id,
+                self.peer,
+                emu._connections,
             )
-        head = record.split(b",", 1)[0]
-        echo = head.decode("ascii") if head.isdigit() and len(head) <= 9 else "0"
-        return self.codec.encode_error(echo, int(Status.INVALID_PARAMETER))
+            emu._log("event", self.id, self.peer, "error", error="too many connections")
+            self._close("closed by the emulator")
+            return
+        emu._connections += 1
+        self._counted = True
+        emu._watch(self)
 
-    def _remember(
+    def data_received(self, data: bytes) -> None:
+        if self._closing:
+            return
+        if self._backlog:  # a chunk read just before reading paused
+            self._backlog += data
+            return
+        try:
+            self._feed(data)
+        except RemoteProtocolError as exc:
+            self._overflow(exc)
+            return
+        if self._wait is None and self._next is None:
+            self._work()
+
+    def eof_received(self) -> bool:
+        self._eof = True
+        if not self._closing and self._wait is None and self._next is None:
+            self._work()
+        return True  # keep the transport: the replies to what was received still go out
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._lost = self._eof = True
+        emu = self._emu
+        emu._idle.pop(self, None)
+        if self._note is None:  # not ended by this side: the client went away
+            self._note = f"reset by the client: {exc}" if exc is not None else "client gone"
+        if self._closing:
+            self._finish()
+            return
+        # Every complete request received is still executed (without replies).
+        self.gone = True
+        if self._wait is None and self._next is None:
+            self._work()
+
+    def pause_writing(self) -> None:
+        # The client does not read its replies: stop executing and reading its requests.
+        self._write_paused = True
+        self._pause_reading()
+
+    def resume_writing(self) -> None:
+        self._write_paused = False
+        self._later()
+
+    # -- the work -------------------------------------------------------------------
+
+    def _work(self) -> None:
+        """Answer the requests held, at most one slice; then yield or wait for more."""
+        self._next = None
+        conn = self.conn
+        answered = 0
+        while not self._closing and self._wait is None:
+            if self._write_paused and not self.gone:
+                break  # resume_writing() goes on
+            if answered == SLICE_RECORDS:
+                self._later()  # the rest in the next loop turn
+                break
+            event: Any
+            try:
+                event = conn.next_event()
+            except RequestError as exc:  # answered <echo>,8002; the connection goes on
+                event = exc
+            except RemoteProtocolError as exc:
+                if not self._eof:  # a tail held over the limit
+                    self._overflow(exc)
+                    break
+                # The client closed in the middle of a record: it is not executed.
+                self._emu._log("undecoded", self.id, self.peer, "request", exc)
+                self._ended_by_client()
+                break
+            if event is NEED_DATA:
+                if self._backlog:
+                    data, self._backlog = self._backlog, b""
+                    try:
+                        self._feed(data)
+                    except RemoteProtocolError as exc:
+                        self._overflow(exc)
+                        break
+                    continue
+                if self._eof:
+                    conn.receive_data(b"")
+                    continue
+                self._resume_reading()
+                break
+            if isinstance(event, ConnectionClosed):
+                self._ended_by_client()
+                break
+            answered += 1
+            try:
+                self._answer(event)
+            except Exception:
+                log.exception("connection %d from %s failed", self.id, self.peer)
+                self._failed()
+                break
+        if answered and not self._lost:
+            self._emu._watch(self)
+        self._flush()
+
+    def _feed(self, data: bytes) -> None:
+        """Give the connection what fits under the buffer limit; hold the rest unread."""
+        room = self._emu.buffer_limit + 1 - self.conn.pending
+        if len(data) > room:
+            if room <= 0:  # complete requests fill the buffer: wait for them to go
+                self._backlog = data
+                self._pause_reading()
+                return
+            self._backlog = data[room:]
+            data = data[:room]
+            self._pause_reading()
+        self.conn.receive_data(data)
+
+    def _answer(self, event: Request | RequestError) -> None:
+        emu = self._emu
+        received_at = time.time()
+        routine: str | None
+        if isinstance(event, Request):
+            request, error, routine = event, None, event.routine
+            record = emu._memo.record_of(event.raw)
+            if emu._tracer is not None:
+                emu._log("request", self.id, self.peer, event)
+        else:
+            request, error, routine = None, event, event.routine
+            record = event.raw.strip(PADDING)
+            emu._log("undecoded", self.id, self.peer, "request", event)
+            log.info("#%d %s: %r refused: %s", self.id, self.peer, record[:80], event.reason)
+        fault = None
+        if emu.faults.armed:
+            fault = emu.faults.match(routine, _part_id(request))
+        processed = fault is None or fault.processes
+        reply, data = emu._reply_to(self.conn, request, error, processed)
+        status = reply.status if processed else None
+        delay = emu._delays.get(routine) if emu._delays and routine is not None else None
+        if delay or (fault is not None and fault.kind in ("delay", "split")):
+            # Replies so far go out now; the rest of the connection waits for this one.
+            self._flush()
+            self._wait = asyncio.get_running_loop().create_task(
+                self._answer_late(
+                    delay or 0.0, fault, request, error, record, reply, data, status, received_at
+                )
+            )
+            return
+        if fault is None:
+            emu._remember(self, record, data, routine, status, None, received_at)
+            self._send(data, reply, routine)
+            return
+        self._misbehave(fault, request, error, record, reply, data, status, received_at)
+
+    def _misbehave(
         self,
-        conn: _Conn,
+        fault: Fault,
+        request: Request | None,
+        error: RequestError | None,
         record: bytes,
-        reply: bytes | None,
-        routine: str | None,
+        reply: Reply | Refusal,
+        data: bytes,
         status: int | None,
-        fault: Fault | None,
         received_at: float,
     ) -> None:
-        if conn.gone:  # nothing will be written
-            reply = None
-        replied_at = time.time() if reply is not None else None
-        kind = fault.kind if fault else None
-        exchange = RecordedExchange(
-            conn.id, conn.peer, record, reply, routine, status, kind, received_at, replied_at
-        )
-        with self._exchanges_lock:
-            self._exchanges.append(exchange)
-        if log.isEnabledFor(logging.INFO):
-            tag = f" [fault {fault.kind}]" if fault else ""
-            log.info(
-                "#%d %s: %s -> %s%s",
-                conn.id,
-                conn.peer,
-                record.decode("latin-1"),
-                reply.strip().decode("latin-1") if reply is not None else "(no reply)",
-                tag,
-            )
+        """Answer as ``fault`` says (every kind but the waiting ones, delay and split)."""
+        emu = self._emu
+        kind = fault.kind
+        routine = request.routine if request is not None else error.routine if error else None
+        log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(), record[:80])
+        if kind in ("no_reply", "close"):
+            emu._remember(self, record, None, routine, status, fault, received_at)
+            if kind == "close":
+                self._close("closed by the emulator")
+            return  # no_reply: the connection stays open, silent
+        mangled, fault_status = emu._mangle(fault, request, error, data)
+        status = fault_status if fault_status is not None else status
+        emu._remember(self, record, mangled, routine, status, fault, received_at)
+        self._send(mangled, None, routine, ends=kind == "partial")
+        if kind == "partial":
+            self._close("closed by the emulator")
 
-    async def _send(self, conn: _Conn, data: bytes) -> bool:
-        """Write a reply; False (and the connection marked gone) if it cannot be."""
-        writer = conn.writer
-        if conn.gone:
-            return False
-        if writer.is_closing():  # the client reset or closed: nobody to answer
-            conn.gone = True
-            log.info("connection %d from %s: client gone; reply dropped", conn.id, conn.peer)
-            return False
-        # Logged before it is written, so that a client holding the reply finds it in
-        # the log (and in exchanges) already.
-        self._trace("feed", conn.id, conn.peer, "reply", data)
-        writer.write(data)
-        try:
-            if writer.transport.get_write_buffer_size():
-                await _within(writer.drain(), self.idle_timeout)
-            else:  # written at once, the usual case: drain cannot wait, so no timer
-                await writer.drain()
-        except (asyncio.TimeoutError, OSError):
-            log.info("connection %d from %s: reply not taken; closed", conn.id, conn.peer)
-            conn.gone = True
-            # Abort (no more waiting on this peer): the reader then ends after the
-            # bytes it holds, whose requests are still executed.
-            writer.transport.abort()
-            return False
-        return True
-
-    async def _answer(self, conn: _Conn, record: bytes, raw: bytes) -> bool:
-        """Answer one request record; returns False when the connection must close."""
-        received_at = time.time()
-        self._trace("feed", conn.id, conn.peer, "request", raw)
-        request, error, routine, part = self._decode(record)
-        if error is not None:
-            log.info("#%d %s: %r refused: %s", conn.id, conn.peer, record[:80], error.reason)
-        fault = self.faults.match(routine, part)
-        reply: bytes | None = None
-        status: int | None = None
-        if fault is None or fault.processes:
-            reply, status = self._process(request, error)
-        delay = self.cell.delays.get(routine) if routine is not None else None
-        if delay:
-            await asyncio.sleep(delay)
-        if fault is None:
-            assert reply is not None
-            self._remember(conn, record, reply, routine, status, None, received_at)
-            # A reply that cannot be delivered does not end the connection: the
-            # requests it still holds are executed (see _send and _Reader).
-            await self._send(conn, reply)
-            return True
-        return await self._apply(conn, fault, record, routine, reply, status, received_at)
-
-    async def _apply(
+    async def _answer_late(
         self,
-        conn: _Conn,
-        fault: Fault,
+        delay: float,
+        fault: Fault | None,
+        request: Request | None,
+        error: RequestError | None,
         record: bytes,
-        routine: str | None,
-        reply: bytes | None,
+        reply: Reply | Refusal,
+        data: bytes,
         status: int | None,
         received_at: float,
-    ) -> bool:
-        """Misbehave as ``fault`` says; returns False when the connection must close."""
-        kind = fault.kind
-        log.info("#%d %s: fault %s on %r", conn.id, conn.peer, fault.describe(), record[:80])
-        base = reply if reply is not None else self._dry_reply(routine, record)
-        terminator = self.profile.reply_terminator
-        if kind in ("no_reply", "close"):
-            self._remember(conn, record, None, routine, status, fault, received_at)
-            return kind == "no_reply"  # no_reply keeps the connection open, silent
-        if kind == "delay":
-            await asyncio.sleep(fault.seconds)
-            self._remember(conn, record, base, routine, status, fault, received_at)
-            await self._send(conn, base)
-            return True
-        if kind == "split":
-            self._remember(conn, record, base, routine, status, fault, received_at)
-            for start in range(0, len(base), fault.chunk):
-                if start:
-                    await asyncio.sleep(fault.pause)
-                if not await self._send(conn, base[start : start + fault.chunk]):
-                    break
-            return True
-        if kind == "partial":
-            body = base[: len(base) - len(terminator)] if base.endswith(terminator) else base
-            size = fault.size if fault.size is not None else body.rfind(b",") + 1
-            data = body[: min(size, len(body))]
-            self._remember(conn, record, data, routine, status, fault, received_at)
-            await self._send(conn, data)
-            return False
-        head = record.split(b",", 1)[0].decode("latin-1")
-        code = str(self._codes[routine]) if routine is not None else head
-        if kind == "garbage":
-            data = fault.data
-        elif kind == "wrong_echo":
-            echo = fault.echo
-            if echo is None:
-                echo = str(int(code) + 1) if code.isdigit() and len(code) <= 9 else "999"
-            comma = base.find(b",")
-            data = echo.encode("ascii") + (base[comma:] if comma != -1 else b"," + base)
-        elif kind == "oversize":
-            size = fault.size if fault.size is not None else _OVERSIZE_DEFAULT
-            head_bytes = f"{code},".encode("latin-1")
-            fill = max(0, size - len(head_bytes) - len(terminator))
-            data = head_bytes + b"9" * fill + terminator
-        else:  # "status"
-            status = fault.status
-            if routine is not None:
-                data = self.codec.encode_reply(routine, status, {})
+    ) -> None:
+        """Answer one request after the cell's delay and a delay or split fault."""
+        emu = self._emu
+        routine = request.routine if request is not None else error.routine if error else None
+        try:
+            if delay:
+                await asyncio.sleep(delay)
+            if fault is None:
+                emu._remember(self, record, data, routine, status, None, received_at)
+                self._send(data, reply, routine)
+            elif fault.kind == "delay":
+                log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(),
+                         record[:80])  # fmt: skip
+                await asyncio.sleep(fault.seconds)
+                emu._remember(self, record, data, routine, status, fault, received_at)
+                self._send(data, reply, routine)
+            elif fault.kind == "split":
+                log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(),
+                         record[:80])  # fmt: skip
+                emu._remember(self, record, data, routine, status, fault, received_at)
+                self._send(b"", reply, routine, log_only=data)
+                for start in range(0, len(data), fault.chunk):
+                    if start:
+                        await asyncio.sleep(fault.pause)
+                    if not self._write(data[start : start + fault.chunk]):
+                        break
             else:
-                data = f"{code},{status}".encode("latin-1") + terminator
-        self._remember(conn, record, data, routine, status, fault, received_at)
-        await self._send(conn, data)
+                self._misbehave(fault, request, error, record, reply, data, status, received_at)
+            self._flush()
+        except asyncio.CancelledError:
+            return  # stopped
+        except Exception:
+            log.exception("connection %d from %s failed", self.id, self.peer)
+            self._failed()
+            return
+        finally:
+            self._wait = None
+        if not self._closing:
+            self._work()
+
+    def _send(
+        self,
+        data: bytes,
+        reply: Reply | Refusal | None,
+        routine: str | None,
+        *,
+        ends: bool = False,
+        log_only: bytes = b"",
+    ) -> None:
+        """Log a reply (before it is sent) and queue its bytes for the slice's write."""
+        if self.gone:
+            return
+        emu = self._emu
+        if emu._tracer is not None:
+            if isinstance(reply, Reply):
+                emu._log("reply", self.id, self.peer, reply)
+            else:
+                emu._log_reply_bytes(self, routine, log_only or data, ends)
+        if data:
+            self._out.append(data)
+
+    def _flush(self) -> None:
+        out = self._out
+        if out:
+            data = out[0] if len(out) == 1 else b"".join(out)
+            out.clear()
+            self._write(data)
+
+    def _write(self, data: bytes) -> bool:
+        """Hand ``data`` to the transport; False (the connection marked gone) if the
+        client is gone."""
+        if self.gone:
+            return False
+        transport = self.transport
+        assert transport is not None
+        if transport.is_closing():  # the client reset or closed: nobody to answer
+            self.gone = True
+            log.info("connection %d from %s: client gone; reply dropped", self.id, self.peer)
+            return False
+        transport.write(data)
         return True
+
+    # -- flow -----------------------------------------------------------------------
+
+    def _later(self) -> None:
+        """Go on in the next loop turn (other connections get theirs first)."""
+        if self._next is None and self._wait is None and not self._finished:
+            self._pause_reading()
+            self._next = asyncio.get_running_loop().call_soon(self._work)
+
+    def _pause_reading(self) -> None:
+        if not (self._read_paused or self._lost or self._closing):
+            self._read_paused = True
+            assert self.transport is not None
+            self.transport.pause_reading()
+
+    def _resume_reading(self) -> None:
+        if self._read_paused and not (
+            self._lost or self._eof or self._write_paused or self._closing
+        ):
+            self._read_paused = False
+            assert self.transport is not None
+            self.transport.resume_reading()
+
+    # -- the end --------------------------------------------------------------------
+
+    def idle(self) -> None:
+        """The idle deadline passed (called by the emulator's one idle timer)."""
+        if self._closing or self._lost:
+            return
+        if self._write_paused:  # replies unread for idle_timeout: give the client up
+            log.info("connection %d from %s: reply not taken; closed", self.id, self.peer)
+            self._note = "reply not taken"
+            self.gone = True
+            self._out.clear()
+            assert self.transport is not None
+            # Abort (no more waiting on this peer); the requests held are still executed.
+            self.transport.abort()
+            return
+        if self._wait is not None or self._next is not None:
+            self._emu._watch(self)  # busy answering (a delay): not idle
+            return
+        log.info(
+            "connection %d from %s: no complete request for %.1f s: closed",
+            self.id,
+            self.peer,
+            self._emu.idle_timeout,
+        )
+        self._emu._log("event", self.id, self.peer, "error", error="idle timeout")
+        self._close("idle timeout")
+
+    def _overflow(self, exc: RemoteProtocolError) -> None:
+        log.warning("connection %d from %s closed: %s", self.id, self.peer, exc)
+        emu = self._emu
+        emu._log("undecoded", self.id, self.peer, "request", exc)
+        emu._log("event", self.id, self.peer, "error", error=str(exc))
+        self._close("request over the buffer limit")
+
+    def _ended_by_client(self) -> None:
+        """Every request the client sent was answered and it closed its side (or left)."""
+        if self._lost:
+            self._finish()
+            return
+        if self.gone:
+            self._close("reply not taken")
+            return
+        self._emu._log("event", self.id, self.peer, "eof", note="client closed its side")
+        self._close("client closed")
+
+    def _failed(self) -> None:
+        # A bug must cost one connection, never the server.
+        self._emu._log("event", self.id, self.peer, "error", error="internal error")
+        self._close("closed by the emulator")
+
+    def _close(self, note: str) -> None:
+        """End the connection from this side: replies queued go out, then FIN."""
+        if self._closing:
+            return
+        self._closing = True
+        if self._note is None:
+            self._note = note
+        if self._next is not None:
+            self._next.cancel()
+            self._next = None
+        if self._wait is not None and self._wait is not asyncio.current_task():
+            self._wait.cancel()
+        self._flush()
+        if self._lost:
+            self._finish()
+        else:
+            assert self.transport is not None
+            self.transport.close()
+
+    def stop(self, abort: bool) -> None:
+        """The emulator stops: close (``abort``: reset) whatever is still open."""
+        self._close("emulator stopped")
+        if abort and not self._lost and self.transport is not None:
+            self.transport.abort()
+
+    def _finish(self) -> None:
+        if self._finished:
+            return
+        self._finished = True
+        emu = self._emu
+        emu._links.discard(self)
+        if self._counted:
+            emu._connections -= 1
+        if self._next is not None:
+            self._next.cancel()
+            self._next = None
+        emu._log("event", self.id, self.peer, "close", note=self._note)
+
+
+def _part_id(request: Request | None) -> int | None:
+    if request is None:
+        return None
+    param = PART_ID_PARAM.get(request.routine)
+    return int(request.args[param]) if param is not None else None
