@@ -76,6 +76,12 @@ PER_COMMAND_MAX = 1.25
 PERSISTENT_MAX = 1.5
 EMULATOR_MAX = 2.0
 IMPORT_MAX_MS = 150.0
+# Targets of issue 12 (the emulator service).
+EMULATOR_VS_BARE_MAX = 1.15
+UVLOOP_PER_COMMAND_MAX = 1.5
+UVLOOP_PERSISTENT_MAX = 1.2
+FAIRNESS_P99_MAX_MS = 50.0
+CELL_BEFORE = "340–575 cycles/s before issue 12"
 RSS_GROWTH_MAX = 1 << 20  # bytes: "flat"
 
 
@@ -105,10 +111,13 @@ def config_dir() -> str | None:
 class Server:
     """A server of ``benchmarks/servers.py`` in its own process; always stopped."""
 
-    def __init__(self, kind: str, *args: str, cpus: set[int] | None = None) -> None:
+    def __init__(
+        self, kind: str, *args: str, cpus: set[int] | None = None, root: Path | None = None
+    ) -> None:
         self.kind = kind
         self.args = args
         self.cpus = cpus
+        self.root = root  # another checkout whose mmkuka the server imports (before/after)
         self.port = 0
         self._proc: subprocess.Popen[bytes] | None = None
         self._errors = tempfile.TemporaryFile()  # noqa: SIM115 - closed by stop()
@@ -120,9 +129,11 @@ class Server:
     def start(self, timeout: float = 30.0) -> Server:
         pin = ["--cpus", ",".join(map(str, sorted(self.cpus)))] if self.cpus else []
         cmd = [sys.executable, str(HERE / "servers.py"), *pin, self.kind, *self.args]
+        env = child_env()
+        if self.root is not None:
+            env["PYTHONPATH"] = str(self.root)
         self._proc = proc = subprocess.Popen(
-            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._errors,
-            env=child_env(),
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._errors, env=env,
         )  # fmt: skip
         assert proc.stdout is not None
         fd = proc.stdout.fileno()
@@ -146,6 +157,20 @@ class Server:
                 seen += chunk
         self.stop()
         raise BenchError(f"{self.kind} server did not start: {seen!r} {self.stderr()}")
+
+    def rss(self) -> int:
+        """Resident memory of the server process, bytes (0 where /proc is missing)."""
+        proc = self._proc
+        if proc is None:
+            return 0
+        try:
+            with open(f"/proc/{proc.pid}/status", encoding="ascii") as status:
+                for row in status:
+                    if row.startswith("VmRSS:"):
+                        return int(row.split()[1]) * 1024
+        except (OSError, ValueError, IndexError):
+            pass
+        return 0
 
     def cpu_seconds(self) -> float:
         """CPU time (user + system) used by the server process so far."""
@@ -572,38 +597,373 @@ def layer_pairs(table: Table, address: tuple[str, int], calls: int, budget: floa
         add_pair(table, label, base, cand, limit)
 
 
-def emulator_pairs(
-    table: Table, minimal: Server, emulator: Server, calls: int, budget: float
-) -> None:
-    # Part 1 needs an open task for 802 to answer 8101, as on the minimal server.
+# ----------------------------------------------------- the emulator service (issue 12)
+#
+# Each section starts its own servers, fresh, so that nothing one section left behind
+# (a server's heap, TIME_WAIT sockets, a warmed cache) weighs on another.
+
+
+def time_wait() -> int | None:
+    """Sockets in TIME_WAIT on this machine (``/proc/net/sockstat``), None if unknown."""
+    try:
+        with open("/proc/net/sockstat", encoding="ascii") as stat:
+            for row in stat:
+                if row.startswith("TCP:"):
+                    fields = row.split()
+                    return int(fields[fields.index("tw") + 1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def settle_time_wait(cap: int, wait_s: float) -> int | None:
+    """Wait (at most ``wait_s``) until at most ``cap`` sockets are in TIME_WAIT.
+
+    Thousands of them (left by the per-command pairs) slow every later connect and
+    accept: the same code measured 1.26x with 83,000 and 1.11x with none. Returns the
+    count when the wait ended.
+    """
+    deadline = time.monotonic() + wait_s
+    count = time_wait()
+    while count is not None and count > cap and time.monotonic() < deadline:
+        time.sleep(0.5)
+        count = time_wait()
+    return count
+
+
+def event_loops(emulator_root: Path | None) -> list[str]:
+    """The loops to measure: asyncio's, and uvloop's when it is installed (and the
+    emulator measured is this checkout's: an older one has no ``--loop``)."""
+    if emulator_root is not None:
+        return ["asyncio"]
+    try:
+        import uvloop  # noqa: F401
+    except ImportError:
+        return ["asyncio"]
+    return ["asyncio", "uvloop"]
+
+
+def emulator_server(
+    cell_file: Path, loop: str, cpus: set[int] | None, root: Path | None, *extra: str
+) -> Server:
+    knows_loops = root is None or "--loop" in (
+        root / "mmkuka" / "_commands" / "emulator.py"
+    ).read_text(encoding="utf-8", errors="replace")
+    loop_args = ("--loop", loop) if knows_loops else ()  # an older checkout: asyncio only
+    return Server("emulator", "--cell", str(cell_file), *loop_args, *extra, cpus=cpus, root=root)
+
+
+def open_bench_task(emulator: Server) -> None:
+    """Part 1 needs an open task for 802 to answer 8101, as on the minimal server."""
     opened = raw_exchange(emulator.address, b"801,1,bench,,1,0,0,0,0,0,0,0,0\r\n")
     if not opened.startswith(b"801,8100,"):
         raise BenchError(f"emulator answered {opened!r} to 801")
-    try:
-        for persistent in (False, True):
-            mode = "persistent" if persistent else "per-command"
-            log(f"   raw client: emulator vs minimal server, {mode}")
-            with contextlib.ExitStack() as stack:
-                if persistent:
-                    raw_min, raw_emu = (
-                        RawPersistent(minimal.address),
-                        RawPersistent(emulator.address),
-                    )
-                    stack.callback(raw_min.close)
-                    stack.callback(raw_emu.close)
-                    base, cand = Side(raw_min, minimal), Side(raw_emu, emulator)
-                else:
-                    base = Side(raw_per_command(minimal.address), minimal)
-                    cand = Side(raw_per_command(emulator.address), emulator)
-                interleaved(base, cand, calls, budget)
-            add_pair(table, f"emulator {mode}", base, cand, EMULATOR_MAX, server_side=True)
-    finally:
-        closed = raw_exchange(emulator.address, b"803,1\r\n")
-        if not closed.startswith(b"803,8102,"):
-            raise BenchError(f"emulator answered {closed!r} to 803")
 
 
-def cell(table: Table, emulator: tuple[str, int], cycles: int) -> None:
+def pair(base_server: Server, cand_server: Server, persistent: bool, calls: int,
+         budget: float) -> tuple[Side, Side]:  # fmt: skip
+    """The raw client against two servers, interleaved."""
+    with contextlib.ExitStack() as stack:
+        if persistent:
+            a, b = RawPersistent(base_server.address), RawPersistent(cand_server.address)
+            stack.callback(a.close)
+            stack.callback(b.close)
+            base, cand = Side(a, base_server), Side(b, cand_server)
+        else:
+            base = Side(raw_per_command(base_server.address), base_server)
+            cand = Side(raw_per_command(cand_server.address), cand_server)
+        interleaved(base, cand, calls, budget)
+    return base, cand
+
+
+class Rounds:
+    """One comparison measured over several rounds, each with fresh server processes."""
+
+    def __init__(self, label: str, base_label: str, limit: float | None) -> None:
+        self.label = label
+        self.base_label = base_label
+        self.limit = limit
+        self.pairs: list[tuple[Side, Side]] = []
+
+    def add(self, base: Side, cand: Side) -> None:
+        self.pairs.append((base, cand))
+
+    def report(self, table: Table, time_waits: list[int | None]) -> None:
+        ratios = [median(c.ns) / median(b.ns) for b, c in self.pairs]
+        ratio = median(ratios)
+        cand = median([median(c.ns) for _, c in self.pairs])
+        base = median([median(b.ns) for b, _ in self.pairs])
+        cand_cpu = median([c.server_cpu_us() for _, c in self.pairs])
+        base_cpu = median([b.server_cpu_us() for b, _ in self.pairs])
+        calls = sum(len(c.ns) for _, c in self.pairs)
+        spread = f"{min(ratios):.2f}–{max(ratios):.2f}" if len(ratios) > 1 else "one round"
+        table.add(
+            self.label,
+            f"median {us(cand)}; server CPU {cand_cpu:.0f} µs/call "
+            f"(n={calls}, {len(ratios)} rounds)",
+            f"{self.base_label} {us(base)}; server CPU {base_cpu:.0f} µs",
+            f"{ratio:.2f}× (rounds {spread})",
+            f"≤ {self.limit:g}×" if self.limit is not None else "none set (info)",
+            None if self.limit is None else ratio <= self.limit,
+            ratio_median=ratio, ratios=ratios, median_us=cand / 1000,
+            baseline_median_us=base / 1000, cpu_us=cand_cpu, baseline_cpu_us=base_cpu,
+            calls=calls, time_wait=time_waits,
+        )  # fmt: skip
+
+
+def emulator_rounds(
+    table: Table,
+    cell_file: Path,
+    cpus: set[int] | None,
+    loop: str,
+    calls: int,
+    rounds: int,
+    budget: float,
+    tw: tuple[int, float],
+    root: Path | None = None,
+) -> None:
+    """The emulator against a bare ``asyncio.Protocol`` server on the same loop (its own
+    cost) and against the minimal ``selectors`` server; A/B pairs in fresh processes,
+    the median of the per-round ratios reported."""
+    per_command_max, persistent_max = (
+        (UVLOOP_PER_COMMAND_MAX, UVLOOP_PERSISTENT_MAX) if loop == "uvloop"
+        else (EMULATOR_MAX, EMULATOR_MAX)
+    )  # fmt: skip
+    modes = ("per-command", "persistent")
+    vs_bare = {m: Rounds(f"emulator {m} ({loop}) vs bare", f"bare {loop}",
+                         EMULATOR_VS_BARE_MAX) for m in modes}  # fmt: skip
+    vs_minimal = {
+        "per-command": Rounds(f"emulator per-command ({loop}) vs minimal", "minimal server",
+                              per_command_max),
+        "persistent": Rounds(f"emulator persistent ({loop}) vs minimal", "minimal server",
+                             persistent_max),
+    }  # fmt: skip
+    bare_minimal = {m: Rounds(f"bare asyncio.Protocol {m} ({loop}) vs minimal",
+                              "minimal server", None) for m in modes}  # fmt: skip
+    waits: list[int | None] = []
+    for number in range(rounds):
+        waits.append(settle_time_wait(*tw))
+        log(f"   {loop} round {number + 1}/{rounds} (TIME_WAIT {waits[-1]})")
+        with contextlib.ExitStack() as stack:
+            minimal = stack.enter_context(Server("minimal", cpus=cpus))
+            bare = stack.enter_context(Server("bare", "--loop", loop, cpus=cpus))
+            emulator = stack.enter_context(emulator_server(cell_file, loop, cpus, root))
+            open_bench_task(emulator)
+            for mode in modes:
+                persistent = mode == "persistent"
+                vs_bare[mode].add(*pair(bare, emulator, persistent, calls, budget))
+                vs_minimal[mode].add(*pair(minimal, emulator, persistent, calls, budget))
+                bare_minimal[mode].add(*pair(minimal, bare, persistent, calls, budget))
+    for group in (vs_bare, vs_minimal, bare_minimal):
+        for mode in modes:
+            group[mode].report(table, waits)
+
+
+class Flood:
+    """Clients pipelining one request line as fast as the emulator takes it.
+
+    One thread, non-blocking sockets: each client sends ``size`` bytes of
+    ``805,<part>,NOSUCH`` (answered 8004, no state changed); the first ``readers`` of
+    them read their replies, the others never do (the emulator must pause them).
+    """
+
+    LINE = b"805,2,NOSUCH\r\n"
+
+    def __init__(self, address: tuple[str, int], clients: int, size: int, readers: int) -> None:
+        self.address = address
+        self.clients = clients
+        self.readers = readers
+        self.data = memoryview(self.LINE * (size // len(self.LINE)))
+        self.sent = 0
+        self.replies = 0
+        self.errors: list[str] = []
+        self._stop = threading.Event()
+        self._started = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="flood", daemon=True)
+
+    def __enter__(self) -> Flood:
+        self._thread.start()
+        if not self._started.wait(30):
+            raise BenchError("flood clients did not connect")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(30)
+
+    def _run(self) -> None:
+        import selectors
+
+        selector = selectors.DefaultSelector()
+        socks: list[socket.socket] = []
+        offsets: dict[socket.socket, int] = {}
+        try:
+            for n in range(self.clients):
+                sock = raw_connect(self.address)
+                sock.setblocking(False)
+                socks.append(sock)
+                offsets[sock] = 0
+                events = selectors.EVENT_WRITE | (selectors.EVENT_READ if n < self.readers else 0)
+                selector.register(sock, events)
+            self._started.set()
+            total = len(self.data)
+            deadline = time.monotonic() + 600  # bounded whatever happens
+            while not self._stop.is_set() and time.monotonic() < deadline:
+                for key, mask in selector.select(timeout=0.05):
+                    sock = key.fileobj
+                    assert isinstance(sock, socket.socket)
+                    if mask & selectors.EVENT_READ:
+                        with contextlib.suppress(BlockingIOError):
+                            self.replies += sock.recv(1 << 20).count(b"\n")
+                    if mask & selectors.EVENT_WRITE and offsets[sock] < total:
+                        with contextlib.suppress(BlockingIOError):
+                            done = sock.send(self.data[offsets[sock] : offsets[sock] + 65536])
+                            offsets[sock] += done
+                            self.sent += done
+                        if offsets[sock] >= total:
+                            reading = key.events & selectors.EVENT_READ
+                            if reading:
+                                selector.modify(sock, selectors.EVENT_READ)
+                            else:
+                                selector.unregister(sock)
+        except OSError as exc:
+            self.errors.append(f"{type(exc).__name__}: {exc}")
+        finally:
+            self._started.set()
+            selector.close()
+            for sock in socks:
+                sock.close()
+
+
+def emulator_fairness(
+    table: Table,
+    cell_file: Path,
+    cpus: set[int] | None,
+    loop: str,
+    cycles: int,
+    clients: int = 20,
+    size: int = 4 << 20,
+    root: Path | None = None,
+) -> None:
+    """A robot's KRL cycles while ``clients`` clients pipeline ``size`` bytes each."""
+    from mmkuka import MM_Init_Socket
+
+    with emulator_server(cell_file, loop, cpus, root) as emulator:
+        session = MM_Init_Socket(
+            XML_NAME, ALIVE_FLAG, RECV_FLAG, TIME_OUT, host=HOST, port=emulator.port,
+            config_dir=config_dir(),
+        )  # fmt: skip
+        latencies: list[int] = []
+        statuses: list[int] = []
+        clock = time.perf_counter_ns
+        with Flood(emulator.address, clients, size, readers=clients // 2) as flood:
+            time.sleep(0.2)  # the flood is under way
+            began = flood.sent
+            for n in range(cycles):
+                features = range(1, FEATURES + 1)
+                calls: list[Callable[[], int]] = [
+                    lambda n=n: session.MSR_Start_Measure(1, "fair", f"F{n}", 1).MSR_Status,
+                    *[lambda f=f: session.MSR_Measure_Feature(1, f) for f in features],
+                    lambda: session.MSR_End_Measure(1).MSR_Status,
+                ]
+                for call in calls:
+                    start = clock()
+                    statuses.append(call())
+                    latencies.append(clock() - start)
+            during = flood.sent - began
+        session.close()
+    failed = sum(1 for s in statuses if s == -99)
+    wrong = sum(1 for s in statuses if s not in (8100, 8101, 8102, -99))
+    worst = p99(latencies)
+    table.add(
+        f"fairness ({loop}): robot under {clients} pipelining clients",
+        f"per command p50 {ms(median(latencies))}, p99 {ms(worst)}, max "
+        f"{ms(max(latencies))} (n={len(latencies)}); -99: {failed}, other errors: {wrong}; "
+        f"flood {during / 2**20:.1f} MiB taken meanwhile, {flood.replies} replies read",
+        target=f"p99 < {FAIRNESS_P99_MAX_MS:g} ms, no -99",
+        ok=worst / 1e6 < FAIRNESS_P99_MAX_MS and not failed and not wrong,
+        p50_ms=median(latencies) / 1e6, p99_ms=worst / 1e6, max_ms=max(latencies) / 1e6,
+        minus_99=failed, wrong=wrong, flood_mib=during / 2**20, flood_replies=flood.replies,
+        flood_errors=flood.errors[:3],
+    )  # fmt: skip
+    if wrong:
+        table.failed = True
+
+
+def pipeline_cycles(address: tuple[str, int], first: int, count: int) -> int:
+    """Run ``count`` full cycles (801, ten 802, 803) on one pipelined connection, part
+    IDs in turn; returns the replies that were not a success."""
+    lines: list[bytes] = []
+    for n in range(first, first + count):
+        part = n % PARTS + 1
+        lines.append(b"801,%d,bench,M%d,1,0,0,0,0,0,0,0,0\r\n" % (part, n))
+        lines += [b"802,%d,%d\r\n" % (part, f) for f in range(1, FEATURES + 1)]
+        lines.append(b"803,%d\r\n" % part)
+    expected = len(lines)
+    got = bytearray()
+    with raw_connect(address) as sock:
+        sock.settimeout(60)
+
+        def read() -> None:
+            with contextlib.suppress(OSError):
+                while got.count(b"\n") < expected:  # bounded by the timeout
+                    chunk = sock.recv(1 << 20)
+                    if not chunk:
+                        return
+                    got.extend(chunk)
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        sock.sendall(b"".join(lines))
+        reader.join(120)
+    replies = bytes(got).split(b"\r\n")[:-1]
+    return (
+        sum(1 for r in replies if not r.split(b",")[1].startswith(b"81")) + expected - len(replies)
+    )
+
+
+def emulator_memory(
+    table: Table, cell_file: Path, cpus: set[int] | None, cycles: int, root: Path | None = None
+) -> None:
+    """The emulator's RSS with its default caps full, and bytes per history record.
+
+    100,000 exchanges are about 8,300 cycles (12 requests each): past that point the
+    exchange log is full and holds steady, so the growth from there to ``cycles`` is
+    the history's alone.
+    """
+    full_log = math.ceil(100_000 / (FEATURES + 2)) + 1
+    cycles = max(cycles, full_log + 1000)
+    chunk = 2000
+    with Server("emulator", "--cell", str(cell_file), cpus=cpus, root=root) as emulator:
+        started = emulator.rss()
+        errors = done = 0
+        marks: dict[int, int] = {}
+        began = time.perf_counter()
+        for target in (full_log, cycles):
+            while done < target:
+                step = min(chunk, target - done)
+                errors += pipeline_cycles(emulator.address, done, step)
+                done += step
+            time.sleep(0.2)
+            marks[target] = emulator.rss()
+        wall = time.perf_counter() - began
+    per_record = (marks[cycles] - marks[full_log]) / (cycles - full_log)
+    table.add(
+        "emulator RSS (exchange log full + history)",
+        f"start {started / 2**20:.1f} MiB; exchange log full ({full_log:,} cycles) "
+        f"{marks[full_log] / 2**20:.1f} MiB; {cycles:,} history records "
+        f"{marks[cycles] / 2**20:.1f} MiB: {per_record:.0f} B per history record "
+        f"(10 items each); {errors} errors; {cycles * (FEATURES + 2) / wall:.0f} requests/s",
+        target="≤ 768 B per record (half of ~1.5 KiB)",
+        ok=per_record <= 768 and not errors,
+        rss_start=started, rss_log_full=marks[full_log], rss_end=marks[cycles],
+        cycles=cycles, bytes_per_record=per_record, errors=errors,
+    )  # fmt: skip
+    if errors:
+        table.failed = True
+
+
+def cell(table: Table, emulator: tuple[str, int], cycles: int, loop: str = "") -> None:
     from mmkuka import Client, KrlSession, load_config
 
     config = load_config(XML_NAME, config_dir=config_dir())
@@ -668,9 +1028,9 @@ def cell(table: Table, emulator: tuple[str, int], cycles: int) -> None:
     if not every:
         raise BenchError(f"no command completed: {errors[:3]}")
     table.add(
-        f"cell {PARTS} parts × {cycles} cycles",
-        f"{total / wall:.1f} cycles/s ({len(every) / wall:.0f} commands/s); per command "
-        f"p50 {ms(median(every))}, p99 {ms(p99(every))}; {len(errors)} errors",
+        f"cell {PARTS} parts × {cycles} cycles" + (f" ({loop})" if loop else ""),
+        f"{total / wall:.1f} cycles/s ({len(every) / wall:.0f} commands/s; {CELL_BEFORE}); "
+        f"per command p50 {ms(median(every))}, p99 {ms(p99(every))}; {len(errors)} errors",
         target="0 errors",
         ok=not errors and total == PARTS * cycles,
         cycles=total, wall_s=wall, cycles_per_s=total / wall, commands=len(every),
@@ -768,6 +1128,45 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="split (default): clients on one CPU, servers on another; "
         "shared: all on one CPU (the CPU-cost view); os: not pinned",
     )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        metavar="N",
+        help="emulator A/B rounds, each with fresh server processes (default 5, quick 1)",
+    )
+    parser.add_argument(
+        "--emulator-calls",
+        type=int,
+        metavar="N",
+        help="calls per side of each emulator pair per round (default 2000, quick 300)",
+    )
+    parser.add_argument(
+        "--fairness-cycles",
+        type=int,
+        metavar="N",
+        help="robot cycles under the pipelining flood (default 10, quick 2)",
+    )
+    parser.add_argument(
+        "--memory-cycles",
+        type=int,
+        metavar="N",
+        help="cycles for the emulator memory section (default 100000: the history full; "
+        "quick 10000)",
+    )
+    parser.add_argument(
+        "--time-wait-cap",
+        type=int,
+        default=5000,
+        metavar="N",
+        help="before each emulator section wait (up to 65 s; not in --quick) until at most "
+        "N sockets are in TIME_WAIT (default 5000)",
+    )
+    parser.add_argument(
+        "--emulator-from",
+        metavar="CHECKOUT",
+        help="measure the emulator of another checkout (a before/after comparison; "
+        "standard loop only)",
+    )
     parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     parser.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
     args = parser.parse_args(argv)  # fmt: skip
@@ -794,22 +1193,72 @@ def run_all(args: argparse.Namespace, table: Table, server_cpus: set[int] | None
     section(table, "import mmkuka")(startup_section)
     with contextlib.ExitStack() as stack:
         tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mmkuka-bench-")))
-        write_cell(tmp / "cell99.toml")
-        minimal = stack.enter_context(Server("minimal", cpus=server_cpus))
-        emulator = stack.enter_context(
-            Server("emulator", "--cell", str(tmp / "cell99.toml"), cpus=server_cpus)
+        cell_file = tmp / "cell99.toml"
+        write_cell(cell_file)
+        with Server("minimal", cpus=server_cpus) as minimal:
+            section(table, "MM_Init_Socket")(
+                lambda: init_socket(table, minimal.address, init_runs, first_init)
+            )
+            section(table, "KRL / Client vs baseline")(
+                lambda: layer_pairs(table, minimal.address, calls, budget)
+            )
+            section(table, "RSS")(lambda: memory(table, minimal.address, small, large))
+        emulator_sections(args, table, server_cpus, cell_file, cycles, budget)
+
+
+def emulator_sections(
+    args: argparse.Namespace,
+    table: Table,
+    cpus: set[int] | None,
+    cell_file: Path,
+    cycles: int,
+    budget: float,
+) -> None:
+    """Issue 12: the emulator's own cost, its fairness, the 99-part cell, its memory."""
+    quick = args.quick
+    root = Path(args.emulator_from).resolve() if args.emulator_from else None
+    loops = event_loops(root)
+    rounds = args.rounds or (1 if quick else 5)
+    calls = args.emulator_calls or (300 if quick else 2000)
+    tw = (args.time_wait_cap, 0.0 if quick else 65.0)
+
+    def settled(body: Callable[[], None]) -> Callable[[], None]:
+        def run() -> None:
+            log(f"   TIME_WAIT sockets: {settle_time_wait(*tw)}")
+            body()
+
+        return run
+
+    for loop in loops:
+        section(table, f"emulator vs bare and minimal servers ({loop})")(
+            lambda loop=loop: emulator_rounds(
+                table, cell_file, cpus, loop, calls, rounds, budget, tw, root
+            )
         )
-        section(table, "MM_Init_Socket")(
-            lambda: init_socket(table, minimal.address, init_runs, first_init)
+    for loop in loops:
+
+        def run_cell(loop: str = loop) -> None:
+            with emulator_server(cell_file, loop, cpus, root) as emulator:
+                cell(table, emulator.address, cycles, loop)
+
+        section(table, f"cell ({loop})")(settled(run_cell))
+    for loop in loops:
+        section(table, f"fairness ({loop})")(
+            settled(
+                lambda loop=loop: emulator_fairness(
+                    table,
+                    cell_file,
+                    cpus,
+                    loop,
+                    args.fairness_cycles or (2 if quick else 10),
+                    root=root,
+                )
+            )
         )
-        section(table, "KRL / Client vs baseline")(
-            lambda: layer_pairs(table, minimal.address, calls, budget)
-        )
-        section(table, "emulator vs minimal server")(
-            lambda: emulator_pairs(table, minimal, emulator, calls, budget)
-        )
-        section(table, "cell")(lambda: cell(table, emulator.address, cycles))
-        section(table, "RSS")(lambda: memory(table, minimal.address, small, large))
+    memory_cycles = args.memory_cycles or (10_000 if quick else 100_000)
+    section(table, "emulator memory")(
+        lambda: emulator_memory(table, cell_file, cpus, memory_cycles, root)
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -827,7 +1276,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     elapsed = time.monotonic() - began
     info["load_after"] = [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else []
-    order = ["baseline", "KRL", "Client", "emulator", "cell", "import", "MM_Init", "RSS"]
+    order = ["baseline", "KRL", "Client", "emulator", "bare", "fairness", "cell", "import",
+             "MM_Init", "RSS"]  # fmt: skip
     table.rows.sort(key=lambda r: next((i for i, p in enumerate(order)
                                         if str(r["row"]).startswith(p)), len(order)))  # fmt: skip
     calls = args.iterations or (1000 if args.quick else 5000)

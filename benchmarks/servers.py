@@ -1,6 +1,7 @@
 """The servers of ``benchmarks/run.py``, each run in its own process (its own GIL).
 
     python benchmarks/servers.py minimal             # the raw-socket floor
+    python benchmarks/servers.py bare [--loop uvloop]  # a bare asyncio.Protocol server
     python benchmarks/servers.py emulator --cell F   # `mmkuka emulator --port 0 --cell F`
     python benchmarks/servers.py --cpus 1 minimal    # pinned to CPU 1 (all its threads)
 
@@ -13,7 +14,13 @@ that dies, even by SIGKILL, never leaves a server behind (and none lives longer 
 loop (epoll on Linux), no framing beyond counting LF bytes, and the same fixed answer
 ``802,8101\\r\\n`` to every request line. It is the server half of the physical floor.
 
-``emulator`` is the real command line (:func:`mmkuka._cli.main`), unchanged.
+``bare`` is the least an event-loop server can do: one :class:`asyncio.Protocol` per
+connection, the same LF counting and fixed answer as ``minimal``, on the standard loop
+(``--loop asyncio``, the default) or on uvloop (``--loop uvloop``). It is the floor of
+the emulator's own cost: the emulator on the same loop minus this is mmkuka's work.
+
+``emulator`` is the real command line (:func:`mmkuka._cli.main`), unchanged (pass
+``--loop asyncio`` or ``--loop uvloop`` through to it).
 """
 
 from __future__ import annotations
@@ -105,6 +112,68 @@ def serve_minimal() -> int:
         listener.close()
 
 
+class _Bare:
+    """The bare protocol: :data:`REPLY` for every LF received, nothing else."""
+
+    def __init__(self) -> None:
+        import asyncio
+
+        class Protocol(asyncio.Protocol):
+            def connection_made(self, transport: asyncio.BaseTransport) -> None:
+                self.transport = transport  # type: ignore[assignment]
+                self.tail = b""
+
+            def data_received(self, data: bytes) -> None:
+                data = self.tail + data
+                end = data.rfind(b"\n")
+                if end != -1:
+                    self.transport.write(REPLY * data.count(b"\n", 0, end + 1))
+                self.tail = data[end + 1 :][-65536:]
+
+            def eof_received(self) -> bool:
+                return False  # close
+
+        self.protocol = Protocol
+
+
+def serve_bare(args: list[str]) -> int:
+    """Serve :class:`_Bare` on the loop ``--loop`` names until told to stop."""
+    import asyncio
+
+    loop_name = args[1] if args[:1] == ["--loop"] and len(args) > 1 else "asyncio"
+    if loop_name == "uvloop":
+        import uvloop
+
+        loop = uvloop.new_event_loop()
+    else:
+        loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    protocol = _Bare().protocol
+
+    async def main() -> None:
+        server = await loop.create_server(protocol, HOST, 0, backlog=1024)
+        port = server.sockets[0].getsockname()[1]
+        print(f"bare {loop_name} server listening on {HOST}:{port}", flush=True)
+        await stop.wait()
+        server.close()
+
+    def wake() -> None:
+        loop.call_soon_threadsafe(stop.set)
+
+    _exit_when_stdin_closes(wake)
+    signal.signal(signal.SIGTERM, lambda *_: wake())
+    timer = threading.Timer(MAX_LIFETIME_S, wake)
+    timer.daemon = True
+    timer.start()
+    try:
+        loop.run_until_complete(main())
+    except KeyboardInterrupt:
+        pass
+    finally:
+        loop.close()
+    return 0
+
+
 def serve_emulator(args: list[str]) -> int:
     """Run ``mmkuka emulator --host 127.0.0.1 --port 0 ARGS`` until told to stop."""
     from mmkuka._cli import main
@@ -125,11 +194,13 @@ def main(argv: list[str]) -> int:
         # Before any thread starts, so that every thread of the server inherits it.
         os.sched_setaffinity(0, {int(cpu) for cpu in argv[1].split(",")})
         argv = argv[2:]
-    if not argv or argv[0] not in ("minimal", "emulator"):
+    if not argv or argv[0] not in ("minimal", "bare", "emulator"):
         print(__doc__, file=sys.stderr)
         return 2
     if argv[0] == "minimal":
         return serve_minimal()
+    if argv[0] == "bare":
+        return serve_bare(argv[1:])
     return serve_emulator(argv[1:])
 
 

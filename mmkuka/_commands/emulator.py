@@ -6,7 +6,8 @@ port when ``--port 0`` picks one), serves, and exits 0 after SIGINT or SIGTERM. 
 
 Binds 127.0.0.1 unless ``--host`` names another address; then it prints a warning on
 stderr before serving (the interface has no authentication). ``--history FILE`` keeps
-the finished parts across restarts (see :mod:`mmkuka.emulator._history`).
+the finished parts across restarts (see :mod:`mmkuka.emulator._history`). ``--loop``
+picks the event loop (uvloop when installed, unless ``--loop asyncio``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from types import FrameType
 from typing import Any
 
 from mmkuka._errors import ConfigError
-from mmkuka.emulator._server import Emulator, is_loopback
+from mmkuka.emulator._server import EVENT_LOOPS, Emulator, is_loopback
 
 __all__ = ["register", "run"]
 
@@ -78,6 +79,13 @@ def register(subparsers: Any) -> None:
         metavar="N",
         help="connections served at once (default 1024)",
     )
+    parser.add_argument(
+        "--loop",
+        choices=EVENT_LOOPS,
+        default="auto",
+        help="event loop: auto (default: uvloop when installed, pip install 'mmkuka[fast]'), "
+        "asyncio (the standard library's, even with uvloop installed) or uvloop",
+    )
     parser.set_defaults(func=run)
 
 
@@ -93,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
             idle_timeout=args.idle_timeout,
             max_connections=args.max_connections,
             history_file=args.history,
+            loop=args.loop,
         )
     except (ConfigError, ValueError) as exc:
         print(f"mmkuka emulator: {exc}", file=sys.stderr)
@@ -126,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
             host = f"[{emulator.host}]" if ":" in emulator.host else emulator.host  # IPv6
             print(f"mmkuka emulator listening on {host}:{emulator.port}", flush=True)
             print(
-                f"cell: {emulator.cell.source}; profile: {emulator.profile.source}; Ctrl-C to stop",
+                f"cell: {emulator.cell.source}; profile: {emulator.profile.source}; "
+                f"event loop: {emulator.event_loop}; Ctrl-C to stop",
                 flush=True,
             )
             # Wake up now and then: the signal handler runs in this thread between waits.

@@ -52,7 +52,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from types import MappingProxyType
-from typing import Any, Final
+from typing import Any, Final, cast
 
 import attrs
 
@@ -149,18 +149,22 @@ class RecordedExchange:
     replied_at: float | None
 
 
+def _exchange(conn: int, peer: str, raw: bytes, *rest: Any) -> RecordedExchange:
+    return RecordedExchange(conn, peer, raw.strip(PADDING), *rest)
+
+
 class _MemoCodec(WireCodec):
     """The profile's codec, remembering the requests and replies it made.
 
     A robot repeats the same few lines (``802,1,1`` every cycle), so each distinct
-    request line is decoded once and each distinct reply encoded once; the records
+    request line is decoded once and each distinct reply encoded once; the exchanges
     kept by :attr:`Emulator.exchanges` then share one bytes object per distinct line.
     Both memos are bounded (:data:`_MEMO_SIZE`), and forgotten at once when full.
     """
 
     def __init__(self, profile: WireProfile) -> None:
         super().__init__(profile)
-        self._requests: dict[bytes, tuple[Request, bytes]] = {}
+        self._requests: dict[bytes, Request] = {}
         self._replies: dict[tuple[Any, ...], Reply] = {}
         self._success = {r: c.success for r, c in profile.commands.items()}
 
@@ -168,17 +172,12 @@ class _MemoCodec(WireCodec):
         key = raw or record
         known = self._requests.get(key)
         if known is not None:
-            return known[0]
+            return known
         request = super().decode_request(record, raw)  # RequestError: not remembered
         if len(self._requests) >= _MEMO_SIZE:
             self._requests.clear()
-        self._requests[key] = (request, record)
+        self._requests[key] = request
         return request
-
-    def record_of(self, raw: bytes) -> bytes:
-        """The record (terminator and padding removed) of a request line decoded here."""
-        known = self._requests.get(raw)
-        return known[1] if known is not None else raw.strip(PADDING)
 
     def reply_event(self, routine: str, status: int, outputs: Mapping[str, FieldValue]) -> Reply:
         """The reply event for ``(routine, status, outputs)``, its wire bytes in ``raw``."""
@@ -297,7 +296,9 @@ class Emulator:
         self._requested = (host, port)
         self._host = host
         self._port = port
-        self._exchanges: collections.deque[RecordedExchange] = collections.deque(
+        # Kept as plain tuples and made RecordedExchange objects when first read (a
+        # tuple costs a tenth of the object to make, per request).
+        self._exchanges: collections.deque[RecordedExchange | tuple[Any, ...]] = collections.deque(
             maxlen=max_exchanges
         )
         self._exchanges_lock = threading.Lock()
@@ -505,7 +506,11 @@ class Emulator:
     def exchanges(self) -> list[RecordedExchange]:
         """Every request received and its reply, oldest first (a snapshot)."""
         with self._exchanges_lock:
-            return list(self._exchanges)
+            held = self._exchanges
+            made = [x if isinstance(x, RecordedExchange) else _exchange(*x) for x in held]
+            held.clear()  # each entry is made an object once
+            held.extend(made)
+            return made
 
     @property
     def history(self) -> list[PartRecord]:
@@ -648,7 +653,7 @@ class Emulator:
     def _remember(
         self,
         link: _Link,
-        record: bytes,
+        raw: bytes,
         reply: bytes | None,
         routine: str | None,
         status: int | None,
@@ -659,9 +664,9 @@ class Emulator:
             reply = None
         replied_at = time.time() if reply is not None else None
         kind = fault.kind if fault else None
-        exchange = RecordedExchange(
-            link.id, link.peer, record, reply, routine, status, kind, received_at, replied_at
-        )
+        # The request as received: RecordedExchange.request strips it when first read.
+        exchange = (link.id, link.peer, raw, reply, routine, status, kind, received_at,
+                    replied_at)  # fmt: skip
         with self._exchanges_lock:
             self._exchanges.append(exchange)
         if log.isEnabledFor(logging.INFO):
@@ -670,7 +675,7 @@ class Emulator:
                 "#%d %s: %s -> %s%s",
                 link.id,
                 link.peer,
-                record.decode("latin-1"),
+                raw.strip(PADDING).decode("latin-1"),
                 reply.strip().decode("latin-1") if reply is not None else "(no reply)",
                 tag,
             )
@@ -786,52 +791,34 @@ class _Link(asyncio.Protocol):
     read its replies).
     """
 
-    __slots__ = (
-        "_backlog",
-        "_closing",
-        "_counted",
-        "_emu",
-        "_eof",
-        "_finished",
-        "_lost",
-        "_next",
-        "_note",
-        "_out",
-        "_read_paused",
-        "_wait",
-        "_write_paused",
-        "conn",
-        "gone",
-        "id",
-        "peer",
-        "transport",
-    )
+    # Defaults for a new connection (class attributes: a connection is made per KUKA
+    # command, and setting fewer attributes per instance is measurably cheaper).
+    transport: asyncio.Transport | None = None
+    id = 0
+    peer = ""
+    gone = False  # a reply could not be delivered: the rest are not sent
+    _backlog = b""  # read from the socket, not yet given to the connection
+    _out = b""  # replies of the current slice, written at its end
+    _next: asyncio.Handle | None = None  # the next slice, scheduled
+    _wait: asyncio.Task[None] | None = None  # a reply being delayed
+    _eof = False  # the peer closed its side (or the transport is gone)
+    _lost = False  # the transport is gone
+    _closing = False  # this side ends the connection; held requests are dropped
+    _finished = False
+    _counted = False  # counts against max_connections
+    _note: str | None = None  # why it ended (the log's close note)
+    _read_paused = False
+    _write_paused = False
 
     def __init__(self, emulator: Emulator) -> None:
         self._emu = emulator
         self.conn = Connection(Role.SERVER, emulator.codec, limit=emulator.buffer_limit)
-        self.transport: asyncio.Transport | None = None
-        self.id = 0
-        self.peer = ""
-        self.gone = False  # a reply could not be delivered: the rest are not sent
-        self._backlog = b""  # read from the socket, not yet given to the connection
-        self._out: list[bytes] = []  # replies of the current slice
-        self._next: asyncio.Handle | None = None  # the next slice, scheduled
-        self._wait: asyncio.Task[None] | None = None  # a reply being delayed
-        self._eof = False  # the peer closed its side (or the transport is gone)
-        self._lost = False  # the transport is gone
-        self._closing = False  # this side ends the connection; held requests are dropped
-        self._finished = False
-        self._counted = False  # counts against max_connections
-        self._note: str | None = None  # why it ended (the log's close note)
-        self._read_paused = False
-        self._write_paused = False
 
     # -- transport callbacks --------------------------------------------------------
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
+        # uvloop's transports have the methods, not the base class: no isinstance.
+        self.transport = cast(asyncio.Transport, transport)
         emu = self._emu
         self.id = next(emu._conn_ids)
         peername = transport.get_extra_info("peername")
@@ -872,6 +859,8 @@ class _Link(asyncio.Protocol):
 
     def eof_received(self) -> bool:
         self._eof = True
+        if not self._backlog:  # else it is noted once the backlog is fed
+            self.conn.receive_data(b"")
         if not self._closing and self._wait is None and self._next is None:
             self._work()
         return True  # keep the transport: the replies to what was received still go out
@@ -934,7 +923,7 @@ class _Link(asyncio.Protocol):
                         self._overflow(exc)
                         break
                     continue
-                if self._eof:
+                if self._eof and not conn.closed:
                     conn.receive_data(b"")
                     continue
                 self._resume_reading()
@@ -949,6 +938,10 @@ class _Link(asyncio.Protocol):
                 log.exception("connection %d from %s failed", self.id, self.peer)
                 self._failed()
                 break
+            if not conn.pending:
+                # Nothing more held (the usual case): the reply goes out now, and the
+                # bookkeeping below is done while it travels.
+                self._flush()
         if answered and not self._lost:
             self._emu._watch(self)
         self._flush()
@@ -970,16 +963,15 @@ class _Link(asyncio.Protocol):
         emu = self._emu
         received_at = time.time()
         routine: str | None
+        raw = event.raw
         if isinstance(event, Request):
             request, error, routine = event, None, event.routine
-            record = emu._memo.record_of(event.raw)
             if emu._tracer is not None:
                 emu._log("request", self.id, self.peer, event)
         else:
             request, error, routine = None, event, event.routine
-            record = event.raw.strip(PADDING)
             emu._log("undecoded", self.id, self.peer, "request", event)
-            log.info("#%d %s: %r refused: %s", self.id, self.peer, record[:80], event.reason)
+            log.info("#%d %s: %r refused: %s", self.id, self.peer, _shown(raw), event.reason)
         fault = None
         if emu.faults.armed:
             fault = emu.faults.match(routine, _part_id(request))
@@ -992,22 +984,22 @@ class _Link(asyncio.Protocol):
             self._flush()
             self._wait = asyncio.get_running_loop().create_task(
                 self._answer_late(
-                    delay or 0.0, fault, request, error, record, reply, data, status, received_at
+                    delay or 0.0, fault, request, error, raw, reply, data, status, received_at
                 )
             )
             return
         if fault is None:
-            emu._remember(self, record, data, routine, status, None, received_at)
+            emu._remember(self, raw, data, routine, status, None, received_at)
             self._send(data, reply, routine)
             return
-        self._misbehave(fault, request, error, record, reply, data, status, received_at)
+        self._misbehave(fault, request, error, raw, reply, data, status, received_at)
 
     def _misbehave(
         self,
         fault: Fault,
         request: Request | None,
         error: RequestError | None,
-        record: bytes,
+        raw: bytes,
         reply: Reply | Refusal,
         data: bytes,
         status: int | None,
@@ -1017,15 +1009,15 @@ class _Link(asyncio.Protocol):
         emu = self._emu
         kind = fault.kind
         routine = request.routine if request is not None else error.routine if error else None
-        log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(), record[:80])
+        log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(), _shown(raw))
         if kind in ("no_reply", "close"):
-            emu._remember(self, record, None, routine, status, fault, received_at)
+            emu._remember(self, raw, None, routine, status, fault, received_at)
             if kind == "close":
                 self._close("closed by the emulator")
             return  # no_reply: the connection stays open, silent
         mangled, fault_status = emu._mangle(fault, request, error, data)
         status = fault_status if fault_status is not None else status
-        emu._remember(self, record, mangled, routine, status, fault, received_at)
+        emu._remember(self, raw, mangled, routine, status, fault, received_at)
         self._send(mangled, None, routine, ends=kind == "partial")
         if kind == "partial":
             self._close("closed by the emulator")
@@ -1036,7 +1028,7 @@ class _Link(asyncio.Protocol):
         fault: Fault | None,
         request: Request | None,
         error: RequestError | None,
-        record: bytes,
+        raw: bytes,
         reply: Reply | Refusal,
         data: bytes,
         status: int | None,
@@ -1049,18 +1041,18 @@ class _Link(asyncio.Protocol):
             if delay:
                 await asyncio.sleep(delay)
             if fault is None:
-                emu._remember(self, record, data, routine, status, None, received_at)
+                emu._remember(self, raw, data, routine, status, None, received_at)
                 self._send(data, reply, routine)
             elif fault.kind == "delay":
                 log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(),
-                         record[:80])  # fmt: skip
+                         _shown(raw))  # fmt: skip
                 await asyncio.sleep(fault.seconds)
-                emu._remember(self, record, data, routine, status, fault, received_at)
+                emu._remember(self, raw, data, routine, status, fault, received_at)
                 self._send(data, reply, routine)
             elif fault.kind == "split":
                 log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(),
-                         record[:80])  # fmt: skip
-                emu._remember(self, record, data, routine, status, fault, received_at)
+                         _shown(raw))  # fmt: skip
+                emu._remember(self, raw, data, routine, status, fault, received_at)
                 self._send(b"", reply, routine, log_only=data)
                 for start in range(0, len(data), fault.chunk):
                     if start:
@@ -1068,7 +1060,7 @@ class _Link(asyncio.Protocol):
                     if not self._write(data[start : start + fault.chunk]):
                         break
             else:
-                self._misbehave(fault, request, error, record, reply, data, status, received_at)
+                self._misbehave(fault, request, error, raw, reply, data, status, received_at)
             self._flush()
         except asyncio.CancelledError:
             return  # stopped
@@ -1099,14 +1091,11 @@ class _Link(asyncio.Protocol):
                 emu._log("reply", self.id, self.peer, reply)
             else:
                 emu._log_reply_bytes(self, routine, log_only or data, ends)
-        if data:
-            self._out.append(data)
+        self._out += data
 
     def _flush(self) -> None:
-        out = self._out
-        if out:
-            data = out[0] if len(out) == 1 else b"".join(out)
-            out.clear()
+        if self._out:
+            data, self._out = self._out, b""
             self._write(data)
 
     def _write(self, data: bytes) -> bool:
@@ -1155,7 +1144,7 @@ class _Link(asyncio.Protocol):
             log.info("connection %d from %s: reply not taken; closed", self.id, self.peer)
             self._note = "reply not taken"
             self.gone = True
-            self._out.clear()
+            self._out = b""
             assert self.transport is not None
             # Abort (no more waiting on this peer); the requests held are still executed.
             self.transport.abort()
@@ -1232,6 +1221,11 @@ class _Link(asyncio.Protocol):
             self._next.cancel()
             self._next = None
         emu._log("event", self.id, self.peer, "close", note=self._note)
+
+
+def _shown(raw: bytes) -> bytes:
+    """A request as a log line quotes it."""
+    return raw.strip(PADDING)[:80]
 
 
 def _part_id(request: Request | None) -> int | None:

@@ -58,7 +58,7 @@ import random
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any
+from typing import Any, TypeVar
 
 import attrs
 
@@ -262,18 +262,18 @@ class _Task:
         return PartRecord(
             number=self.number,
             part_id=self.part.part_id,
-            name=self.name,
+            name=_shared(self.name),
             sn=self.sn,
             project=self.project,
             qc_mode=self.qc_mode,
-            customs=self.customs,
+            customs=_shared(self.customs),
             round=self.round,
             rounds=self.part.rounds,
             continuous_mode=self.continuous_mode,
-            items=tuple(self.items.values()),
-            features=tuple(self.features),
+            items=_shared(tuple(self.items.values()), by_identity=True),
+            features=_shared(tuple(self.features)),
             judge=judge,
-            failed_count=counts,
+            failed_count=_shared(counts),
             aborted=reason is not None,
             abort_reason=reason,
             opened_at=self.opened_at,
@@ -281,9 +281,42 @@ class _Task:
         )
 
 
+_SHARED_MAX = 4096
+_SHARED: dict[Any, Any] = {}
+_T = TypeVar("_T", str, tuple[Any, ...])
+
+
+def _shared(value: _T, *, by_identity: bool = False) -> _T:
+    """One object for equal names and tuples across history records (memory: a cell
+    measures the same few combinations over and over). ``by_identity``: a tuple of
+    items, told apart by the identity of its items (shared too, see
+    ``CellState._measure``) so that no item is hashed. Bounded; forgotten at once
+    when full."""
+    key: Any = (tuple, *map(id, value)) if by_identity else value
+    known = _SHARED.get(key)
+    if known is not None and known == value:
+        return known  # type: ignore[no-any-return]
+    if len(_SHARED) >= _SHARED_MAX:
+        _SHARED.clear()
+    _SHARED[key] = value
+    return value
+
+
 def _beyond(item: Item, deviation: float) -> int:
     size = abs(deviation)
     return sum(1 for tol in item.tolerances if size > tol)
+
+
+def _result(feature: int, item: Item, deviation: float) -> ItemResult:
+    return ItemResult(
+        feature,
+        item.name,
+        item.nominal,
+        item.nominal + deviation,
+        deviation,
+        item.tolerances,
+        _beyond(item, deviation),
+    )
 
 
 def _rng(*parts: object) -> random.Random:
@@ -354,6 +387,8 @@ class CellState:
         self._success = {r: c.success for r, c in profile.commands.items()}
         self._max_history = max_history
         self._lock = threading.RLock()
+        # (part ID, Index_Num) -> the results of its items with a fixed deviation
+        self._fixed: dict[tuple[int, int], tuple[ItemResult, ...]] = {}
         self.sink: Callable[[PartRecord], None] | None = None
         """Called with every record as it enters the history, under the state lock and
         before the reply is encoded (the emulator's history file appends it here, so a
@@ -538,30 +573,23 @@ class CellState:
             return _NO_FEATURE, {}
         if feature.status is not None:
             return feature.status, {}
-        sn_key = task.sn or f"#{task.number}"
-        for item in feature.items:
-            if item.random is None:
-                deviation = item.deviation
-            else:
+        fixed = self._fixed.get((part.part_id, index))
+        if fixed is None:  # the results of fixed deviations, made once (CPU and memory)
+            fixed = tuple(_result(index, item, item.deviation) for item in feature.items)
+            self._fixed[(part.part_id, index)] = fixed
+        for item, result in zip(feature.items, fixed, strict=True):
+            if item.random is not None:
                 rng = _rng(
                     self.cell.seed,
                     item.random.seed,
                     part.part_id,
-                    sn_key,
+                    task.sn or f"#{task.number}",
                     index,
                     item.name,
                     task.round,
                 )
-                deviation = rng.gauss(item.random.mean, item.random.sigma)
-            task.items[(index, item.name)] = ItemResult(
-                index,
-                item.name,
-                item.nominal,
-                item.nominal + deviation,
-                deviation,
-                item.tolerances,
-                _beyond(item, deviation),
-            )
+                result = _result(index, item, rng.gauss(item.random.mean, item.random.sigma))
+            task.items[(index, item.name)] = result
         task.features[index] = None
         return self._ok("MSR_Measure_Feature")
 
