@@ -982,7 +982,9 @@ class _Link(asyncio.Protocol):
         if delay or (fault is not None and fault.kind in ("delay", "split")):
             # Replies so far go out now; the rest of the connection waits for this one.
             self._flush()
-            self._wait = asyncio.get_running_loop().create_task(
+            loop = self._emu._loop
+            assert loop is not None
+            self._wait = loop.create_task(
                 self._answer_late(
                     delay or 0.0, fault, request, error, raw, reply, data, status, received_at
                 )
@@ -1118,7 +1120,9 @@ class _Link(asyncio.Protocol):
         """Go on in the next loop turn (other connections get theirs first)."""
         if self._next is None and self._wait is None and not self._finished:
             self._pause_reading()
-            self._next = asyncio.get_running_loop().call_soon(self._work)
+            loop = self._emu._loop
+            assert loop is not None
+            self._next = loop.call_soon(self._work)
 
     def _pause_reading(self) -> None:
         if not (self._read_paused or self._lost or self._closing):

@@ -170,3 +170,23 @@ def test_port_in_use_exits_2() -> None:
         )  # fmt: skip
     assert result.returncode == 2
     assert f"cannot start on 127.0.0.1:{port}" in result.stderr
+
+
+def test_loop_option_picks_the_event_loop_and_says_which(running: list[Running]) -> None:
+    emulator = Running("--port", "0", "--loop", "asyncio")
+    running.append(emulator)
+    port = emulator.port()
+    info = emulator.lines.get(timeout=30)
+    assert info is not None and "event loop: asyncio;" in info, info
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(b"800,1,2\r\n")
+        assert sock.recv(100) == b"800,8105\r\n"
+
+
+def test_loop_option_refuses_an_unknown_loop() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "mmkuka._cli", "emulator", "--port", "0", "--loop", "trio"],
+        env=_env(), capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert "invalid choice: 'trio'" in result.stderr
