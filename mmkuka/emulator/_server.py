@@ -149,8 +149,12 @@ class RecordedExchange:
     replied_at: float | None
 
 
-def _exchange(conn: int, peer: str, raw: bytes, *rest: Any) -> RecordedExchange:
-    return RecordedExchange(conn, peer, raw.strip(PADDING), *rest)
+def _peer_text(peername: Any) -> str:
+    return f"{peername[0]}:{peername[1]}" if isinstance(peername, tuple) else str(peername)
+
+
+def _exchange(conn: int, peername: Any, raw: bytes, *rest: Any) -> RecordedExchange:
+    return RecordedExchange(conn, _peer_text(peername), raw.strip(PADDING), *rest)
 
 
 class _MemoCodec(WireCodec):
@@ -665,7 +669,7 @@ class Emulator:
         replied_at = time.time() if reply is not None else None
         kind = fault.kind if fault else None
         # The request as received: RecordedExchange.request strips it when first read.
-        exchange = (link.id, link.peer, raw, reply, routine, status, kind, received_at,
+        exchange = (link.id, link.peername, raw, reply, routine, status, kind, received_at,
                     replied_at)  # fmt: skip
         with self._exchanges_lock:
             self._exchanges.append(exchange)
@@ -795,7 +799,8 @@ class _Link(asyncio.Protocol):
     # command, and setting fewer attributes per instance is measurably cheaper).
     transport: asyncio.Transport | None = None
     id = 0
-    peer = ""
+    peername: Any = None  # as the socket gives it; ``peer`` is its text, made when needed
+    _peer: str | None = None
     gone = False  # a reply could not be delivered: the rest are not sent
     _backlog = b""  # read from the socket, not yet given to the connection
     _out = b""  # replies of the current slice, written at its end
@@ -814,6 +819,13 @@ class _Link(asyncio.Protocol):
         self._emu = emulator
         self.conn = Connection(Role.SERVER, emulator.codec, limit=emulator.buffer_limit)
 
+    @property
+    def peer(self) -> str:
+        """The client, ``host:port``."""
+        if self._peer is None:
+            self._peer = _peer_text(self.peername)
+        return self._peer
+
     # -- transport callbacks --------------------------------------------------------
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -821,8 +833,7 @@ class _Link(asyncio.Protocol):
         self.transport = cast(asyncio.Transport, transport)
         emu = self._emu
         self.id = next(emu._conn_ids)
-        peername = transport.get_extra_info("peername")
-        self.peer = f"{peername[0]}:{peername[1]}" if isinstance(peername, tuple) else str(peername)
+        self.peername = transport.get_extra_info("peername")
         emu._links.add(self)
         if emu._tracer is not None:
             emu._log("event", self.id, self.peer, "open")
@@ -849,8 +860,12 @@ class _Link(asyncio.Protocol):
         if self._backlog:  # a chunk read just before reading paused
             self._backlog += data
             return
+        conn = self.conn
         try:
-            self._feed(data)
+            if len(data) + conn.pending <= self._emu.buffer_limit:
+                conn.receive_data(data)  # the usual case: it all fits
+            else:
+                self._feed(data)
         except RemoteProtocolError as exc:
             self._overflow(exc)
             return
@@ -926,7 +941,8 @@ class _Link(asyncio.Protocol):
                 if self._eof and not conn.closed:
                     conn.receive_data(b"")
                     continue
-                self._resume_reading()
+                if self._read_paused:
+                    self._resume_reading()
                 break
             if isinstance(event, ConnectionClosed):
                 self._ended_by_client()
@@ -938,13 +954,14 @@ class _Link(asyncio.Protocol):
                 log.exception("connection %d from %s failed", self.id, self.peer)
                 self._failed()
                 break
-            if not conn.pending:
+            if self._out and not conn.pending:
                 # Nothing more held (the usual case): the reply goes out now, and the
                 # bookkeeping below is done while it travels.
                 self._flush()
         if answered and not self._lost:
             self._emu._watch(self)
-        self._flush()
+        if self._out:
+            self._flush()
 
     def _feed(self, data: bytes) -> None:
         """Give the connection what fits under the buffer limit; hold the rest unread."""
@@ -992,7 +1009,10 @@ class _Link(asyncio.Protocol):
             return
         if fault is None:
             emu._remember(self, raw, data, routine, status, None, received_at)
-            self._send(data, reply, routine)
+            if emu._tracer is None and not self.gone:  # the usual case, in short
+                self._out += data
+            else:
+                self._send(data, reply, routine)
             return
         self._misbehave(fault, request, error, raw, reply, data, status, received_at)
 
@@ -1180,7 +1200,8 @@ class _Link(asyncio.Protocol):
         if self.gone:
             self._close("reply not taken")
             return
-        self._emu._log("event", self.id, self.peer, "eof", note="client closed its side")
+        if self._emu._tracer is not None:
+            self._emu._log("event", self.id, self.peer, "eof", note="client closed its side")
         self._close("client closed")
 
     def _failed(self) -> None:
@@ -1224,7 +1245,8 @@ class _Link(asyncio.Protocol):
         if self._next is not None:
             self._next.cancel()
             self._next = None
-        emu._log("event", self.id, self.peer, "close", note=self._note)
+        if emu._tracer is not None:
+            emu._log("event", self.id, self.peer, "close", note=self._note)
 
 
 def _shown(raw: bytes) -> bytes:
