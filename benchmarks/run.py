@@ -158,31 +158,30 @@ class Server:
         self.stop()
         raise BenchError(f"{self.kind} server did not start: {seen!r} {self.stderr()}")
 
-    def rss(self) -> int:
-        """Resident memory of the server process, bytes (0 where /proc is missing)."""
+    def _proc_file(self, name: str) -> str:
+        """The server process's ``/proc/PID/NAME``; empty when there is none (not Linux)."""
         proc = self._proc
         if proc is None:
-            return 0
+            return ""
         try:
-            with open(f"/proc/{proc.pid}/status", encoding="ascii") as status:
-                for row in status:
-                    if row.startswith("VmRSS:"):
-                        return int(row.split()[1]) * 1024
-        except (OSError, ValueError, IndexError):
-            pass
+            with open(f"/proc/{proc.pid}/{name}", encoding="ascii") as file:
+                return file.read()
+        except OSError:
+            return ""
+
+    def rss(self) -> int:
+        """Resident memory of the server process, bytes (0 where /proc is missing)."""
+        for row in self._proc_file("status").splitlines():
+            if row.startswith("VmRSS:"):
+                return int(row.split()[1]) * 1024
         return 0
 
     def cpu_seconds(self) -> float:
         """CPU time (user + system) used by the server process so far."""
-        proc = self._proc
-        if proc is None:
+        fields = self._proc_file("stat").rsplit(")", 1)[-1].split()
+        if len(fields) < 13:  # not Linux: no server CPU figures
             return 0.0
-        try:
-            with open(f"/proc/{proc.pid}/stat", encoding="ascii") as stat:
-                fields = stat.read().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        except (OSError, ValueError, IndexError):  # not Linux: no server CPU figures
-            return 0.0
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
     def stderr(self) -> str:
         self._errors.seek(0)
@@ -1132,7 +1131,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--rounds",
         type=int,
         metavar="N",
-        help="emulator A/B rounds, each with fresh server processes (default 5, quick 1)",
+        help="emulator A/B rounds, each with fresh server processes (default 3, quick 1)",
     )
     parser.add_argument(
         "--emulator-calls",
@@ -1156,10 +1155,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--time-wait-cap",
         type=int,
-        default=5000,
+        default=15_000,
         metavar="N",
-        help="before each emulator section wait (up to 65 s; not in --quick) until at most "
-        "N sockets are in TIME_WAIT (default 5000)",
+        help="before each emulator section and round wait (up to 65 s; not in --quick) until "
+        "at most N sockets are in TIME_WAIT (default 15000)",
     )
     parser.add_argument(
         "--emulator-from",
@@ -1218,7 +1217,7 @@ def emulator_sections(
     quick = args.quick
     root = Path(args.emulator_from).resolve() if args.emulator_from else None
     loops = event_loops(root)
-    rounds = args.rounds or (1 if quick else 5)
+    rounds = args.rounds or (1 if quick else 3)
     calls = args.emulator_calls or (300 if quick else 2000)
     tw = (args.time_wait_cap, 0.0 if quick else 65.0)
 

@@ -52,7 +52,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from types import MappingProxyType
-from typing import Any, Final, cast
+from typing import Any, Final
 
 import attrs
 
@@ -759,10 +759,11 @@ class Emulator:
 
     # -- idle deadlines ---------------------------------------------------------------
 
-    def _watch(self, link: _Link) -> None:
+    def _watch(self, link: _Link, new: bool = False) -> None:
         """(Re)start ``link``'s idle deadline: it moves to the end of the queue."""
         idle = self._idle
-        idle.pop(link, None)
+        if not new:
+            idle.pop(link, None)
         assert self._loop is not None
         idle[link] = self._loop.time() + self.idle_timeout
         if self._idle_timer is None:
@@ -830,7 +831,7 @@ class _Link(asyncio.Protocol):
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         # uvloop's transports have the methods, not the base class: no isinstance.
-        self.transport = cast(asyncio.Transport, transport)
+        self.transport = transport  # type: ignore[assignment]
         emu = self._emu
         self.id = next(emu._conn_ids)
         self.peername = transport.get_extra_info("peername")
@@ -852,7 +853,7 @@ class _Link(asyncio.Protocol):
             return
         emu._connections += 1
         self._counted = True
-        emu._watch(self)
+        emu._watch(self, new=True)
 
     def data_received(self, data: bytes) -> None:
         if self._closing:
@@ -877,7 +878,10 @@ class _Link(asyncio.Protocol):
         if not self._backlog:  # else it is noted once the backlog is fed
             self.conn.receive_data(b"")
         if not self._closing and self._wait is None and self._next is None:
-            self._work()
+            if self._backlog or self.conn.pending:
+                self._work()  # what is held first
+            else:
+                self._ended_by_client()  # nothing held (the usual case)
         return True  # keep the transport: the replies to what was received still go out
 
     def connection_lost(self, exc: Exception | None) -> None:
@@ -955,8 +959,8 @@ class _Link(asyncio.Protocol):
                 self._failed()
                 break
             if self._out and not conn.pending:
-                # Nothing more held (the usual case): the reply goes out now, and the
-                # bookkeeping below is done while it travels.
+                # Nothing more held (a lone request, the usual case): the reply goes out
+                # now, and the bookkeeping below is done while it travels.
                 self._flush()
         if answered and not self._lost:
             self._emu._watch(self)
@@ -996,93 +1000,72 @@ class _Link(asyncio.Protocol):
         reply, data = emu._reply_to(self.conn, request, error, processed)
         status = reply.status if processed else None
         delay = emu._delays.get(routine) if emu._delays and routine is not None else None
+        if delay or fault is not None:
+            self._answer_slowly(
+                _Answer(request, error, routine, raw, reply, data, status, received_at, fault),
+                delay,
+            )
+            return
+        emu._remember(self, raw, data, routine, status, None, received_at)
+        if emu._tracer is None and not self.gone:  # the usual case, in short
+            self._out += data
+        else:
+            self._send(data, reply, routine)
+
+    def _answer_slowly(self, x: _Answer, delay: float | None) -> None:
+        """Answer a request a fault or a cell delay applies to."""
+        fault = x.fault
+        if fault is not None:
+            log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(), _shown(x.raw))
         if delay or (fault is not None and fault.kind in ("delay", "split")):
             # Replies so far go out now; the rest of the connection waits for this one.
             self._flush()
             loop = self._emu._loop
             assert loop is not None
-            self._wait = loop.create_task(
-                self._answer_late(
-                    delay or 0.0, fault, request, error, raw, reply, data, status, received_at
-                )
-            )
+            self._wait = loop.create_task(self._answer_late(x, delay or 0.0))
             return
-        if fault is None:
-            emu._remember(self, raw, data, routine, status, None, received_at)
-            if emu._tracer is None and not self.gone:  # the usual case, in short
-                self._out += data
-            else:
-                self._send(data, reply, routine)
-            return
-        self._misbehave(fault, request, error, raw, reply, data, status, received_at)
+        self._misbehave(x)
 
-    def _misbehave(
-        self,
-        fault: Fault,
-        request: Request | None,
-        error: RequestError | None,
-        raw: bytes,
-        reply: Reply | Refusal,
-        data: bytes,
-        status: int | None,
-        received_at: float,
-    ) -> None:
-        """Answer as ``fault`` says (every kind but the waiting ones, delay and split)."""
+    def _misbehave(self, x: _Answer) -> None:
+        """Answer as the fault says (every kind but the waiting ones, delay and split)."""
         emu = self._emu
-        kind = fault.kind
-        routine = request.routine if request is not None else error.routine if error else None
-        log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(), _shown(raw))
+        fault = x.fault
+        kind = fault.kind if fault is not None else None
+        if kind is None or kind == "delay":  # after its wait, the real reply
+            emu._remember(self, x.raw, x.data, x.routine, x.status, fault, x.received_at)
+            self._send(x.data, x.reply, x.routine)
+            return
+        assert fault is not None
         if kind in ("no_reply", "close"):
-            emu._remember(self, raw, None, routine, status, fault, received_at)
+            emu._remember(self, x.raw, None, x.routine, x.status, fault, x.received_at)
             if kind == "close":
                 self._close("closed by the emulator")
             return  # no_reply: the connection stays open, silent
-        mangled, fault_status = emu._mangle(fault, request, error, data)
-        status = fault_status if fault_status is not None else status
-        emu._remember(self, raw, mangled, routine, status, fault, received_at)
-        self._send(mangled, None, routine, ends=kind == "partial")
+        mangled, fault_status = emu._mangle(fault, x.request, x.error, x.data)
+        status = fault_status if fault_status is not None else x.status
+        emu._remember(self, x.raw, mangled, x.routine, status, fault, x.received_at)
+        self._send(mangled, None, x.routine, ends=kind == "partial")
         if kind == "partial":
             self._close("closed by the emulator")
 
-    async def _answer_late(
-        self,
-        delay: float,
-        fault: Fault | None,
-        request: Request | None,
-        error: RequestError | None,
-        raw: bytes,
-        reply: Reply | Refusal,
-        data: bytes,
-        status: int | None,
-        received_at: float,
-    ) -> None:
+    async def _answer_late(self, x: _Answer, delay: float) -> None:
         """Answer one request after the cell's delay and a delay or split fault."""
-        emu = self._emu
-        routine = request.routine if request is not None else error.routine if error else None
+        fault = x.fault
         try:
             if delay:
                 await asyncio.sleep(delay)
-            if fault is None:
-                emu._remember(self, raw, data, routine, status, None, received_at)
-                self._send(data, reply, routine)
-            elif fault.kind == "delay":
-                log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(),
-                         _shown(raw))  # fmt: skip
+            if fault is not None and fault.kind == "delay":
                 await asyncio.sleep(fault.seconds)
-                emu._remember(self, raw, data, routine, status, fault, received_at)
-                self._send(data, reply, routine)
-            elif fault.kind == "split":
-                log.info("#%d %s: fault %s on %r", self.id, self.peer, fault.describe(),
-                         _shown(raw))  # fmt: skip
-                emu._remember(self, raw, data, routine, status, fault, received_at)
-                self._send(b"", reply, routine, log_only=data)
-                for start in range(0, len(data), fault.chunk):
+            if fault is not None and fault.kind == "split":
+                self._emu._remember(self, x.raw, x.data, x.routine, x.status, fault, x.received_at)
+                self._send(b"", x.reply, x.routine, log_only=x.data)
+                for start in range(0, len(x.data), fault.chunk):
                     if start:
                         await asyncio.sleep(fault.pause)
-                    if not self._write(data[start : start + fault.chunk]):
+                    if not self._write(x.data[start : start + fault.chunk]):
                         break
             else:
-                self._misbehave(fault, request, error, raw, reply, data, status, received_at)
+                self._misbehave(x)
             self._flush()
         except asyncio.CancelledError:
             return  # stopped
@@ -1247,6 +1230,21 @@ class _Link(asyncio.Protocol):
             self._next = None
         if emu._tracer is not None:
             emu._log("event", self.id, self.peer, "close", note=self._note)
+
+
+@attrs.define
+class _Answer:
+    """A request on its way to an answer a fault or a delay applies to."""
+
+    request: Request | None
+    error: RequestError | None
+    routine: str | None
+    raw: bytes
+    reply: Reply | Refusal
+    data: bytes  # the reply's bytes (the dry reply's, for a fault that does not process)
+    status: int | None
+    received_at: float
+    fault: Fault | None
 
 
 def _shown(raw: bytes) -> bytes:

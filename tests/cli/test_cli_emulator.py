@@ -150,26 +150,28 @@ def test_sigint_with_clients_connected_prints_no_traceback(running: list[Running
     assert any(line.startswith("mmkuka emulator stopped") for line in emulator.rest())
 
 
+def exits_2(*args: str) -> str:
+    """Run ``mmkuka emulator ARGS``, which must exit 2 at once; returns its stderr."""
+    result = subprocess.run(
+        [sys.executable, "-m", "mmkuka._cli", "emulator", *args],
+        env=_env(), capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 2, result
+    return result.stderr
+
+
 def test_bad_cell_file_exits_2_with_the_reason(tmp_path: Path) -> None:
     cell = tmp_path / "cell.toml"
     cell.write_text("[parts.0]\n", encoding="utf-8")
-    result = subprocess.run(
-        [sys.executable, "-m", "mmkuka._cli", "emulator", "--port", "0", "--cell", str(cell)],
-        env=_env(), capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
-    assert result.returncode == 2
-    assert f"{cell}: [parts]: key '0' must be a part ID 1..99" in result.stderr
+    err = exits_2("--port", "0", "--cell", str(cell))
+    assert f"{cell}: [parts]: key '0' must be a part ID 1..99" in err
 
 
 def test_port_in_use_exits_2() -> None:
     with socket.create_server(("127.0.0.1", 0)) as taken:
         port = taken.getsockname()[1]
-        result = subprocess.run(
-            [sys.executable, "-m", "mmkuka._cli", "emulator", "--port", str(port)],
-            env=_env(), capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-    assert result.returncode == 2
-    assert f"cannot start on 127.0.0.1:{port}" in result.stderr
+        err = exits_2("--port", str(port))
+    assert f"cannot start on 127.0.0.1:{port}" in err
 
 
 def test_loop_option_picks_the_event_loop_and_says_which(running: list[Running]) -> None:
@@ -184,9 +186,4 @@ def test_loop_option_picks_the_event_loop_and_says_which(running: list[Running])
 
 
 def test_loop_option_refuses_an_unknown_loop() -> None:
-    result = subprocess.run(
-        [sys.executable, "-m", "mmkuka._cli", "emulator", "--port", "0", "--loop", "trio"],
-        env=_env(), capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
-    assert result.returncode == 2
-    assert "invalid choice: 'trio'" in result.stderr
+    assert "invalid choice: 'trio'" in exits_2("--port", "0", "--loop", "trio")
