@@ -761,38 +761,59 @@ def emulator_rounds(
 class Flood:
     """Clients pipelining one request line as fast as the emulator takes it.
 
-    One thread, non-blocking sockets: each client sends ``size`` bytes of
-    ``805,<part>,NOSUCH`` (answered 8004, no state changed); the first ``readers`` of
-    them read their replies, the others never do (the emulator must pause them).
+    In a child process of its own (the flooders are other machines: they must not
+    share the robot's GIL), one thread, non-blocking sockets: each client sends
+    ``size`` bytes of ``805,2,NOSUCH`` (answered 8004, no state changed); the first
+    ``readers`` of them read their replies, the others never do (the emulator must
+    pause them). :attr:`sent` and :attr:`replies` are live counters.
     """
 
     LINE = b"805,2,NOSUCH\r\n"
 
     def __init__(self, address: tuple[str, int], clients: int, size: int, readers: int) -> None:
+        import multiprocessing
+
+        context = multiprocessing.get_context("fork")
         self.address = address
         self.clients = clients
         self.readers = readers
-        self.data = memoryview(self.LINE * (size // len(self.LINE)))
-        self.sent = 0
-        self.replies = 0
+        self.size = size
+        self._sent = context.Value("q", 0)
+        self._replies = context.Value("q", 0)
+        self._stop = context.Event()
+        self._started = context.Event()
+        self._errors = context.Queue()
+        self._proc = context.Process(target=self._run, name="flood", daemon=True)
         self.errors: list[str] = []
-        self._stop = threading.Event()
-        self._started = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="flood", daemon=True)
+
+    @property
+    def sent(self) -> int:
+        return int(self._sent.value)
+
+    @property
+    def replies(self) -> int:
+        return int(self._replies.value)
 
     def __enter__(self) -> Flood:
-        self._thread.start()
+        self._proc.start()
         if not self._started.wait(30):
+            self.__exit__()
             raise BenchError("flood clients did not connect")
         return self
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
-        self._thread.join(30)
+        self._proc.join(30)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(10)
+        while not self._errors.empty():
+            self.errors.append(self._errors.get())
 
     def _run(self) -> None:
         import selectors
 
+        data = memoryview(self.LINE * (self.size // len(self.LINE)))
         selector = selectors.DefaultSelector()
         socks: list[socket.socket] = []
         offsets: dict[socket.socket, int] = {}
@@ -805,7 +826,7 @@ class Flood:
                 events = selectors.EVENT_WRITE | (selectors.EVENT_READ if n < self.readers else 0)
                 selector.register(sock, events)
             self._started.set()
-            total = len(self.data)
+            total = len(data)
             deadline = time.monotonic() + 600  # bounded whatever happens
             while not self._stop.is_set() and time.monotonic() < deadline:
                 for key, mask in selector.select(timeout=0.05):
@@ -813,20 +834,19 @@ class Flood:
                     assert isinstance(sock, socket.socket)
                     if mask & selectors.EVENT_READ:
                         with contextlib.suppress(BlockingIOError):
-                            self.replies += sock.recv(1 << 20).count(b"\n")
+                            self._replies.value += sock.recv(1 << 20).count(b"\n")
                     if mask & selectors.EVENT_WRITE and offsets[sock] < total:
                         with contextlib.suppress(BlockingIOError):
-                            done = sock.send(self.data[offsets[sock] : offsets[sock] + 65536])
+                            done = sock.send(data[offsets[sock] : offsets[sock] + 65536])
                             offsets[sock] += done
-                            self.sent += done
+                            self._sent.value += done
                         if offsets[sock] >= total:
-                            reading = key.events & selectors.EVENT_READ
-                            if reading:
+                            if key.events & selectors.EVENT_READ:
                                 selector.modify(sock, selectors.EVENT_READ)
                             else:
                                 selector.unregister(sock)
         except OSError as exc:
-            self.errors.append(f"{type(exc).__name__}: {exc}")
+            self._errors.put(f"{type(exc).__name__}: {exc}")
         finally:
             self._started.set()
             selector.close()
@@ -878,7 +898,7 @@ def emulator_fairness(
         f"fairness ({loop}): robot under {clients} pipelining clients",
         f"per command p50 {ms(median(latencies))}, p99 {ms(worst)}, max "
         f"{ms(max(latencies))} (n={len(latencies)}); -99: {failed}, other errors: {wrong}; "
-        f"flood {during / 2**20:.1f} MiB taken meanwhile, {flood.replies} replies read",
+        f"{during / 2**20:.1f} MiB flooded meanwhile, {flood.replies} replies read",
         target=f"p99 < {FAIRNESS_P99_MAX_MS:g} ms, no -99",
         ok=worst / 1e6 < FAIRNESS_P99_MAX_MS and not failed and not wrong,
         p50_ms=median(latencies) / 1e6, p99_ms=worst / 1e6, max_ms=max(latencies) / 1e6,
@@ -1128,6 +1148,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "shared: all on one CPU (the CPU-cost view); os: not pinned",
     )
     parser.add_argument(
+        "--sections",
+        type=lambda text: set(text.split(",")),
+        default={"client", "emulator"},
+        metavar="LIST",
+        help="which sections to run: client, emulator, or client,emulator (default)",
+    )
+    parser.add_argument(
         "--rounds",
         type=int,
         metavar="N",
@@ -1173,6 +1200,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         parser.error("--iterations must be 1..10000000")
     if args.cycles is not None and not 1 <= args.cycles <= 100_000:
         parser.error("--cycles must be 1..100000")
+    if not args.sections or not args.sections <= {"client", "emulator"}:
+        parser.error("--sections takes client, emulator or both, comma-separated")
     return args
 
 
@@ -1189,20 +1218,23 @@ def run_all(args: argparse.Namespace, table: Table, server_cpus: set[int] | None
         nonlocal first_init
         first_init = startup(table, import_runs)
 
-    section(table, "import mmkuka")(startup_section)
+    if "client" in args.sections:
+        section(table, "import mmkuka")(startup_section)
     with contextlib.ExitStack() as stack:
         tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mmkuka-bench-")))
         cell_file = tmp / "cell99.toml"
         write_cell(cell_file)
-        with Server("minimal", cpus=server_cpus) as minimal:
-            section(table, "MM_Init_Socket")(
-                lambda: init_socket(table, minimal.address, init_runs, first_init)
-            )
-            section(table, "KRL / Client vs baseline")(
-                lambda: layer_pairs(table, minimal.address, calls, budget)
-            )
-            section(table, "RSS")(lambda: memory(table, minimal.address, small, large))
-        emulator_sections(args, table, server_cpus, cell_file, cycles, budget)
+        if "client" in args.sections:
+            with Server("minimal", cpus=server_cpus) as minimal:
+                section(table, "MM_Init_Socket")(
+                    lambda: init_socket(table, minimal.address, init_runs, first_init)
+                )
+                section(table, "KRL / Client vs baseline")(
+                    lambda: layer_pairs(table, minimal.address, calls, budget)
+                )
+                section(table, "RSS")(lambda: memory(table, minimal.address, small, large))
+        if "emulator" in args.sections:
+            emulator_sections(args, table, server_cpus, cell_file, cycles, budget)
 
 
 def emulator_sections(

@@ -75,7 +75,7 @@ __all__ = ["EVENT_LOOPS", "SLICE_RECORDS", "Emulator", "RecordedExchange", "is_l
 
 log = logging.getLogger("mmkuka.emulator.server")
 
-SLICE_RECORDS: Final = 32
+SLICE_RECORDS: Final = 16
 """Most requests one connection answers per event-loop turn before it yields.
 
 At a few microseconds per request, 20 connections each pipelining without pause hold
