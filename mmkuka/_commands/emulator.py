@@ -16,6 +16,8 @@ which recorded ones never came.
 ``--web [HOST:]PORT`` also serves the web view (the page and its JSON control API;
 needs ``pip install "mmkuka[web]"``) and prints ``web view: URL``; beyond loopback the
 URL carries the control token.
+
+``--loop`` picks the event loop (uvloop when installed, unless ``--loop asyncio``).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from mmkuka._commands._common import DEFAULT_HOST, DEFAULT_PORT, fail, plain
 from mmkuka._errors import ConfigError, MissingDependency
 from mmkuka._net import is_loopback
 from mmkuka.emulator._cell import bundled_cell_names
-from mmkuka.emulator._server import Emulator
+from mmkuka.emulator._server import EVENT_LOOPS, Emulator
 
 __all__ = ["register", "run"]
 
@@ -114,6 +116,13 @@ def register(subparsers: Any) -> None:
         help="the token the web view's control requests must carry (default: none on "
         "loopback, a random one printed at start beyond it)",
     )
+    parser.add_argument(
+        "--loop",
+        choices=EVENT_LOOPS,
+        default="auto",
+        help="event loop: auto (default: uvloop when installed, pip install 'mmkuka[fast]'), "
+        "asyncio (the standard library's, even with uvloop installed) or uvloop",
+    )
     parser.set_defaults(func=run)
 
 
@@ -133,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
             strict=getattr(args, "strict", None),
             web=args.web,
             web_token=args.web_token,
+            loop=args.loop,
         )
     except (ConfigError, ValueError, MissingDependency) as exc:
         return fail("emulator", exc)
@@ -160,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
             mode = "; strict mode" if emulator.strict else ""
             print(
                 f"cell: {emulator.cell.source}; profile: {emulator.profile.source}{mode}; "
-                "Ctrl-C to stop",
+                f"event loop: {emulator.event_loop}; Ctrl-C to stop",
                 flush=True,
             )
             if emulator.replay is not None:

@@ -290,8 +290,19 @@ class FaultPlan:
         with self._lock:
             return [(a.fault, a.seen, a.fired) for a in self._active]
 
+    @property
+    def armed(self) -> bool:
+        """True if any fault is armed.
+
+        Read without the lock: a fault armed from another thread at this moment
+        applies from the next request.
+        """
+        return bool(self._active)
+
     def match(self, routine: str | None, part: int | None) -> Fault | None:
         """Return the fault that fires for this request (and count it), or None."""
+        if not self._active:  # the usual case: nothing armed, no lock to take
+            return None
         with self._lock:
             for i, active in enumerate(self._active):
                 fault = active.fault
