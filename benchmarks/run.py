@@ -1,15 +1,22 @@
-"""mmkuka against the raw-socket floor, side by side in one run (issue 7).
+"""mmkuka against the raw-socket floor, side by side in one run (issues 7 and 12).
 
-    PYTHONPATH=. python benchmarks/run.py             # the full run (about a minute)
+    PYTHONPATH=. python benchmarks/run.py             # the full run (about 8 minutes)
     PYTHONPATH=. python benchmarks/run.py --quick     # under 30 s
     PYTHONPATH=. python benchmarks/run.py --iterations 20000 --cycles 20 --json out.json
+    PYTHONPATH=. python benchmarks/run.py --sections emulator   # the emulator's only
+
+The client sections (issue 7) share one minimal server; the emulator sections (issue
+12: its own cost against a bare ``asyncio.Protocol`` server on each event loop, its
+fairness under pipelining clients, the 99-part cell, its memory with the caps full)
+each start fresh servers, in A/B rounds where they compare, with TIME_WAIT sockets
+drained before each round.
 
 Everything runs on 127.0.0.1. Placement, so that no server shares the client's GIL:
 
-* the minimal raw-socket server and the emulator (``mmkuka emulator --port 0``, the
-  real command line) each run in their own process (``benchmarks/servers.py``), started
-  once and stopped on every path (also Ctrl-C); they exit on their own if this process
-  dies (their stdin closes);
+* the minimal raw-socket server, the bare ``asyncio.Protocol`` server and the emulator
+  (``mmkuka emulator --port 0``, the real command line) each run in their own process
+  (``benchmarks/servers.py``), stopped on every path (also Ctrl-C); they exit on their
+  own if this process dies (their stdin closes);
 * every client (the raw-socket baseline, the Client and KRL layers, the 99 cell
   threads) runs in this process; ``import mmkuka`` is timed in fresh subprocesses;
 * ``--placement split`` (default): this process is pinned to one CPU and the servers

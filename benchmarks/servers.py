@@ -25,6 +25,7 @@ the emulator's own cost: the emulator on the same loop minus this is mmkuka's wo
 
 from __future__ import annotations
 
+import asyncio
 import os
 import selectors
 import signal
@@ -112,34 +113,28 @@ def serve_minimal() -> int:
         listener.close()
 
 
-class _Bare:
+class BareProtocol(asyncio.Protocol):
     """The bare protocol: :data:`REPLY` for every LF received, nothing else."""
 
-    def __init__(self) -> None:
-        import asyncio
+    transport: asyncio.Transport
+    tail = b""
 
-        class Protocol(asyncio.Protocol):
-            def connection_made(self, transport: asyncio.BaseTransport) -> None:
-                self.transport = transport  # type: ignore[assignment]
-                self.tail = b""
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]  # uvloop's: not a subclass
 
-            def data_received(self, data: bytes) -> None:
-                data = self.tail + data
-                end = data.rfind(b"\n")
-                if end != -1:
-                    self.transport.write(REPLY * data.count(b"\n", 0, end + 1))
-                self.tail = data[end + 1 :][-65536:]
+    def data_received(self, data: bytes) -> None:
+        data = self.tail + data
+        end = data.rfind(b"\n")
+        if end != -1:
+            self.transport.write(REPLY * data.count(b"\n", 0, end + 1))
+        self.tail = data[end + 1 :][-65536:]
 
-            def eof_received(self) -> bool:
-                return False  # close
-
-        self.protocol = Protocol
+    def eof_received(self) -> bool:
+        return False  # close
 
 
 def serve_bare(args: list[str]) -> int:
-    """Serve :class:`_Bare` on the loop ``--loop`` names until told to stop."""
-    import asyncio
-
+    """Serve :class:`BareProtocol` on the loop ``--loop`` names until told to stop."""
     loop_name = args[1] if args[:1] == ["--loop"] and len(args) > 1 else "asyncio"
     if loop_name == "uvloop":
         import uvloop
@@ -148,10 +143,9 @@ def serve_bare(args: list[str]) -> int:
     else:
         loop = asyncio.new_event_loop()
     stop = asyncio.Event()
-    protocol = _Bare().protocol
 
     async def main() -> None:
-        server = await loop.create_server(protocol, HOST, 0, backlog=1024)
+        server = await loop.create_server(BareProtocol, HOST, 0, backlog=1024)
         port = server.sockets[0].getsockname()[1]
         print(f"bare {loop_name} server listening on {HOST}:{port}", flush=True)
         await stop.wait()
