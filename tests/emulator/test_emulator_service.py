@@ -190,6 +190,22 @@ def test_a_client_that_does_not_read_is_paused_until_it_does(
     assert transport.reading
 
 
+def test_a_client_that_never_reads_is_given_up_and_its_requests_still_run(
+    hand: tuple[Emulator, asyncio.AbstractEventLoop],
+) -> None:
+    emulator, loop = hand
+    transport, link = connect(emulator, loop)
+    link.data_received(REQUEST * 2)
+    link.pause_writing()
+    link.data_received(REQUEST * 3)
+    link.idle()  # its idle deadline passed with the replies still unread
+    assert transport.closed
+    turn(loop)
+    replies = [x.reply for x in emulator.exchanges]
+    assert replies == [REPLY] * 2 + [None] * 3  # executed, nothing more sent
+    assert transport.writes == [REPLY * 2] and emulator.connections == 0
+
+
 def test_a_client_gone_while_requests_are_held_still_has_them_executed(
     hand: tuple[Emulator, asyncio.AbstractEventLoop],
 ) -> None:
