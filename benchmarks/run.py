@@ -80,8 +80,11 @@ PARTS = 99
 FEATURES = 10  # ten 802 per cycle
 
 # Targets of issue 7 §2.
-PER_COMMAND_MAX = 1.25
-AIO_PER_COMMAND_MAX = 1.15  # issue 13: AsyncClient against the minimal asyncio client
+# Targets (ratio to the raw-socket client on the same server, same run).
+KRL_PER_COMMAND_MAX = 1.10  # a KRL routine, a connection per command
+CLIENT_PERSISTENT_MAX = 1.15  # the Client on one persistent connection
+PER_COMMAND_MAX = 1.25  # the others (Client per-command, KRL persistent: not tightened)
+AIO_PER_COMMAND_MAX = 1.15  # AsyncClient against the minimal asyncio client
 PERSISTENT_MAX = 1.5
 EMULATOR_MAX = 2.0
 WEB_MAX = 1.10  # issue 14: a web page open costs the emulator at most 10 %
@@ -586,8 +589,11 @@ def layer_pairs(table: Table, address: tuple[str, int], calls: int, budget: floa
     results: list[tuple[str, Side, Side, float]] = []
     for persistent in (False, True):
         mode = "persistent" if persistent else "per-command"
-        limit = PERSISTENT_MAX if persistent else PER_COMMAND_MAX
         for layer in ("KRL", "Client"):
+            if persistent:
+                limit = CLIENT_PERSISTENT_MAX if layer == "Client" else PERSISTENT_MAX
+            else:
+                limit = KRL_PER_COMMAND_MAX if layer == "KRL" else PER_COMMAND_MAX
             log(f"   {layer} {mode} vs baseline")
             with contextlib.ExitStack() as stack:
                 if persistent:

@@ -1062,10 +1062,13 @@ class _Link(asyncio.Protocol):
         if emu.faults.armed:
             fault = emu.faults.match(routine, _part_id(request))
         processed = fault is None or fault.processes
-        reply, data = emu._reply_to(self.conn, request, error, processed)
-        status = reply.status if processed else None
+        answered, data = emu._reply_to(self.conn, request, error, processed)
+        status = answered.status if processed else None
+        reply: Reply | Refusal | None = answered
         if emu.replay is not None and processed:  # a recorded reply replaces the state's
-            data, status = emu.replay.answer(raw.strip(PADDING), data, status)
+            recorded, status = emu.replay.answer(raw.strip(PADDING), data, status)
+            if recorded is not data:  # logged as the bytes sent, not the state's reply
+                data, reply = recorded, None
         delay = emu._delays.get(routine) if emu._delays and routine is not None else None
         if delay or fault is not None:
             self._answer_slowly(
@@ -1307,7 +1310,7 @@ class _Answer:
     error: RequestError | None
     routine: str | None
     raw: bytes
-    reply: Reply | Refusal
+    reply: Reply | Refusal | None  # None: replayed bytes, logged as sent
     data: bytes  # the reply's bytes (the dry reply's, for a fault that does not process)
     status: int | None
     received_at: float
