@@ -139,3 +139,44 @@ def make_session() -> Iterator[Callable[..., KrlSession]]:
     yield make
     for session in sessions:
         session.close()
+
+
+# Modules whose tests wait on deadlines, drive whole cells or start browsers and
+# subprocesses: all marked slow, so that `pytest -m "not slow"` stays a quick loop
+# (single slow tests elsewhere carry @pytest.mark.slow themselves).
+SLOW_MODULES = frozenset(
+    {
+        "aio/test_aio_faults.py",
+        "aio/test_aio_leaks.py",
+        "aio/test_aio_scale.py",
+        "aio/test_aio_cancel.py",
+        "aio/test_aio_calibration.py",
+        "emulator/test_emulator_attacks.py",
+        "emulator/test_emulator_web_api.py",
+        "emulator/test_emulator_web_browser.py",
+        "emulator/test_emulator_strict.py",
+        "emulator/test_emulator_service.py",
+        "tools/test_proxy_idle.py",
+        "tools/test_learn_hostile.py",
+        "tools/test_proxy_cli_lines.py",
+        "docs/test_real_cell_workflow.py",
+        "config/test_toml_hostile.py",
+        "docs/test_snippets.py",
+        "krl_program/test_krl_runner_cli.py",
+        "aio/test_aio_client.py",
+        "aio/test_aio_docs.py",
+        "cli/test_cli_emulator.py",
+        "protocol/test_learn_roundtrip.py",
+        "emulator/test_emulator_replay.py",
+        "tools/test_proxy.py",
+    }
+)
+_TESTS = os.path.dirname(os.path.abspath(__file__))
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test of :data:`SLOW_MODULES` slow."""
+    for item in items:
+        relative = os.path.relpath(str(item.path), _TESTS).replace(os.sep, "/")
+        if relative in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
