@@ -12,6 +12,7 @@ from __future__ import annotations
 import ipaddress
 import os
 import socket
+import tempfile
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -57,6 +58,45 @@ def _require_loopback(sock: socket.socket, address: Any) -> None:
 
 _real_connect = socket.socket.connect
 _real_connect_ex = socket.socket.connect_ex
+
+# The same guard for every Python subprocess a test starts (``python -m mmkuka ...``,
+# the examples, pytest-in-pytest): a ``sitecustomize`` on PYTHONPATH, which the
+# subprocess helpers keep (they prepend the checkout to it, never replace it).
+_SUBPROCESS_GUARD = """
+import ipaddress, socket
+
+_connect, _connect_ex = socket.socket.connect, socket.socket.connect_ex
+
+
+def _check(sock, address):
+    if sock.family in (socket.AF_INET, socket.AF_INET6):
+        host = str(address[0]).split("%", 1)[0]
+        try:
+            loopback = ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            loopback = False
+        if not loopback:
+            raise ConnectionRefusedError(f"test subprocess: {host} is beyond loopback")
+
+
+def connect(self, address):
+    _check(self, address)
+    return _connect(self, address)
+
+
+def connect_ex(self, address):
+    _check(self, address)
+    return _connect_ex(self, address)
+
+
+socket.socket.connect, socket.socket.connect_ex = connect, connect_ex
+"""
+_GUARD_DIR = tempfile.mkdtemp(prefix="mmkuka-loopback-guard-")
+with open(os.path.join(_GUARD_DIR, "sitecustomize.py"), "w", encoding="utf-8") as _guard:
+    _guard.write(_SUBPROCESS_GUARD)
+os.environ["PYTHONPATH"] = os.pathsep.join(
+    p for p in (_GUARD_DIR, os.environ.get("PYTHONPATH")) if p
+)
 
 
 def _guarded_connect(self: socket.socket, address: Any) -> None:

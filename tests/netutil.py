@@ -162,7 +162,10 @@ def mmkuka_server(
     Reads stdout up to the ``listening on HOST:PORT`` line and yields ``(process,
     port)``; a process still running at the end is killed (bounded waits).
     """
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
+    }
     proc = subprocess.Popen(
         [sys.executable, "-m", "mmkuka", *args],
         stdout=subprocess.PIPE, stderr=stderr, stdin=subprocess.DEVNULL, env=env, cwd=REPO,

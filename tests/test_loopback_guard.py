@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
 
+import conftest
 import pytest
 from conftest import NonLoopbackConnect
 
@@ -11,10 +15,23 @@ import mmkuka
 import mmkuka._krl as krl
 
 
-def test_guard_refuses_the_bundled_address_before_any_packet() -> None:
-    # The bundled XML's server; the guard raises before the kernel sends a SYN.
+def test_guard_refuses_the_bundled_address_before_any_packet(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The bundled XML's server; the guard raises before the kernel sends a SYN. Should
+    # the guard ever let it through, the call still stops here, not in the network.
+    monkeypatch.setattr(conftest, "_real_connect", lambda *a: pytest.fail("guard let it pass"))
     with pytest.raises(NonLoopbackConnect), socket.socket() as sock:
         sock.connect(("192.168.174.1", 4000))
+
+
+def test_subprocesses_get_the_same_guard() -> None:
+    # Every `python -m mmkuka ...` a test starts inherits PYTHONPATH, hence the guard.
+    code = "import socket; socket.socket().connect(('192.0.2.1', 9))"  # TEST-NET-1
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=30, env=dict(os.environ))  # fmt: skip
+    assert done.returncode == 1
+    assert "test subprocess: 192.0.2.1 is beyond loopback" in done.stderr
 
 
 def test_a_krl_session_without_host_override_fails_loudly() -> None:

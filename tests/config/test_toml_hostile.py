@@ -54,7 +54,10 @@ def outcome_within(call: Callable[[], object], seconds: float = 10.0) -> BaseExc
 
 
 def cli(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
+    }
     return subprocess.run(
         [sys.executable, "-m", "mmkuka", *args],
         capture_output=True, text=True, timeout=timeout, env=env, cwd=REPO,

@@ -139,7 +139,10 @@ def _fields(config: object) -> dict[str, object]:
 def test_send_with_a_receive_zero_xml_names_the_file_not_timeout(tmp_path: Path) -> None:
     path = tmp_path / "Zero.xml"
     path.write_bytes(replaced('Receive="5000"', 'Receive="0"'))
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
+    }
     done = subprocess.run(
         [sys.executable, "-m", "mmkuka", "send", "--xml", str(path), "--host", "127.0.0.1",
          "--port", "9", "800,1,1"],

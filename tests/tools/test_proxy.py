@@ -457,7 +457,10 @@ def test_cli_usage_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
 @pytest.mark.slow
 def test_proxy_as_a_real_subprocess(line_server: Server, tmp_path: Path) -> None:
     log = tmp_path / "sub.jsonl"
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
+    }
     proc = subprocess.Popen(
         [sys.executable, "-m", "mmkuka._cli", "proxy", "--listen", "127.0.0.1:0",
          "--to", f"127.0.0.1:{line_server.port}", "--log", str(log)],

@@ -102,10 +102,11 @@ def test_a_connection_that_keeps_talking_is_not_idle(server: LineServer) -> None
 
 
 def test_cli_idle_timeout_option(server: LineServer) -> None:
+    path = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)
     bad = subprocess.run(
         [sys.executable, "-m", "mmkuka", "proxy", "--to", f"{HOST}:{server.port}",
          "--idle-timeout", "0"],
-        capture_output=True, text=True, timeout=30, env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True, text=True, timeout=30, env={**os.environ, "PYTHONPATH": path},
         cwd=REPO,
     )  # fmt: skip
     assert bad.returncode == 2 and "--idle-timeout" in bad.stderr

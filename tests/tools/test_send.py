@@ -258,7 +258,10 @@ def test_help_states_the_exit_codes(capsys: pytest.CaptureFixture[str]) -> None:
 
 @pytest.mark.slow
 def test_send_as_a_real_subprocess(server: LineServer) -> None:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
+    }
     done = subprocess.run(
         [sys.executable, "-m", "mmkuka._cli", "send", "--port", str(server.port),
          "--timeout", "2", "-"],
