@@ -43,14 +43,14 @@ from mmkuka._client import (
     end_measure_result,
     key_args,
     name_the_calibration,
+    outputs_of,
     padded_customs,
     start_measure_result,
 )
 from mmkuka._errors import CalibrationFailed, CommunicationError, MoveError, MsrError
 from mmkuka._transport import Transport
 from mmkuka.protocol._fields import FieldValue
-from mmkuka.protocol.codec import Reply, WireCodec
-from mmkuka.protocol.profile import COMMANDS
+from mmkuka.protocol.codec import Reply, Request, WireCodec
 
 __all__ = ["AsyncClient", "AsyncRobotMotion", "drive_calibration_async"]
 
@@ -196,15 +196,19 @@ class AsyncClient(ClientCore):
         value, as there.
         """
         request, start, deadline = self._begin(routine, args, timeout, deadline)
+        return await self._exchange(request, start, deadline)
+
+    async def _exchange(self, request: Request, start: float, deadline: float) -> Reply:
+        """The one call path: run ``request`` before ``deadline``, remember the pair."""
         try:
             reply = await self.transport.exchange(request, deadline)
         except CommunicationError as exc:
-            self._exchange_failed(exc, routine, request, start, deadline)
+            self._exchange_failed(exc, request.routine, request, start, deadline)
             raise
         except BaseException:  # cancelled: no reply was taken
             self._exchanged(request, start, None)
             raise
-        self._exchanged(request, start, reply.raw)
+        self._last = (request, reply.raw, start, time.monotonic())
         return reply
 
     async def call(self, routine: str, args: Mapping[str, object]) -> Mapping[str, FieldValue]:
@@ -218,12 +222,12 @@ class AsyncClient(ClientCore):
         return reply.outputs
 
     async def _call(self, routine: str, *values: object) -> Mapping[str, FieldValue]:
-        # :meth:`call` with the IN parameters in the routine's order, one await shorter.
-        args = COMMANDS[routine].bind(values)
-        reply = await self.request(routine, args)
-        if not reply.ok:
-            raise MsrError(routine, reply.status, key_args(args))
-        return reply.outputs
+        # :meth:`call` with the IN parameters in the routine's order (the command table).
+        self._last = None
+        request = self.codec.request_for(routine, values)
+        start = time.monotonic()
+        reply = await self._exchange(request, start, start + self.timeout)
+        return outputs_of(reply, request.args)
 
     # -- the six measurement commands ---------------------------------------------
 

@@ -30,6 +30,7 @@ import asyncio
 import contextlib
 import enum
 import errno
+import logging
 import os
 import socket
 import sys
@@ -40,7 +41,7 @@ from typing import NoReturn
 import tenacity
 
 from mmkuka._errors import CommunicationError, ReplyTimeout
-from mmkuka._transport import Link, Transport, _DeadlinePassed, _retryable, kept
+from mmkuka._transport import Link, Transport, _DeadlinePassed, _retryable, kept, wire_log
 from mmkuka.protocol.codec import Reply, Request
 
 __all__ = ["AsyncLink", "AsyncTransport"]
@@ -205,26 +206,34 @@ class AsyncLink(Link):
         sock = self._sock
         if sock is None:
             raise CommunicationError(f"connection {self.id} to {self.peer} is closed")
-        data = self.conn.send(request)
-        self.outgoing(data, request)
+        conn = self.conn
+        data = conn.send(request)
+        watched = self._transport._listening or wire_log.isEnabledFor(logging.DEBUG)
         loop = routine.loop
         routine.phase = _Phase.SEND
         try:
             await loop.sock_sendall(sock, data)
         except OSError as exc:
-            self.conn.send_failed()
+            conn.send_failed()
+            if watched:
+                self.outgoing(data, request)
             raise CommunicationError(f"send to {self.peer} failed: {exc}") from exc
         except BaseException:  # cut short mid-send: the line may be half out
-            self.conn.send_failed()
+            conn.send_failed()
+            if watched:
+                self.outgoing(data, request)
             raise
+        if watched:
+            self.outgoing(data, request)  # after the send, while the server works
         routine.phase = _Phase.RECEIVE
-        while (reply := self.next_reply()) is None:
+        while True:  # nothing is held after a send: receive first, then look
             try:
                 chunk = await loop.sock_recv(sock, 65536)
             except OSError as exc:
                 raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
-            self.incoming(chunk)
-        return reply
+            reply = self.received(chunk, watched)
+            if reply is not None:
+                return reply
 
     def cut_short(self, routine: _Routine) -> CommunicationError | None:
         """The error to give if the deadline cut the exchange short (before closing)."""
@@ -380,9 +389,27 @@ class AsyncTransport:
             RemoteProtocolError: the reply breaks the protocol.
             asyncio.CancelledError: the task was cancelled (the connection is closed).
         """
-        routine = _Routine(asyncio.get_running_loop(), deadline, self.endpoint.connect_timeout)
+        endpoint = self.endpoint
+        routine = _Routine(asyncio.get_running_loop(), deadline, endpoint.connect_timeout)
+        lock = self._lock
         try:
-            link = await self._open(deadline, routine)
+            # _open() and _connect() spelled out: every await level here is resumed at
+            # each suspension of the call, and this is every routine's path.
+            await lock.acquire()
+            try:
+                link, self._link = self._link, None
+                if link is None or kept(link) is None:
+                    timeout = endpoint.connect_timeout
+                    limit = deadline if timeout <= 0 else min(deadline, time.monotonic() + timeout)
+                    routine.connecting(limit)
+                    try:
+                        sock = await self._connect_once(limit, routine)
+                    except OSError as first:
+                        sock = await self._retry(first, limit, routine)
+                    link = AsyncLink(endpoint, sock)
+            except BaseException:
+                lock.release()
+                raise
             try:
                 reply = await link.run(request, routine)
             except BaseException as exc:
@@ -391,7 +418,7 @@ class AsyncTransport:
                 self._release(link, False)
                 raise
         except asyncio.CancelledError:
-            routine.reraise(self.endpoint)
+            routine.reraise(endpoint)
         finally:
             routine.done()
         self._release(link, True)

@@ -129,7 +129,7 @@ def key_args(args: Mapping[str, object]) -> dict[str, object]:
     return dict(list(args.items())[:_KEY_ARGS])
 
 
-def _outputs_of(reply: Reply, args: Mapping[str, object]) -> Mapping[str, FieldValue]:
+def outputs_of(reply: Reply, args: Mapping[str, object]) -> Mapping[str, FieldValue]:
     if not reply.ok:
         raise MsrError(reply.routine, reply.status, key_args(args))
     return reply.outputs
@@ -418,14 +418,14 @@ class Client(ClientCore):
             InvalidArgument: an argument breaks its rule (nothing was sent).
             CommunicationError: the exchange failed (see :meth:`request`).
         """
-        return _outputs_of(self.request(routine, args), args)
+        return outputs_of(self.request(routine, args), args)
 
     def _call(self, routine: str, *values: object) -> Mapping[str, FieldValue]:
         """:meth:`call` with the IN parameters in the routine's order (the command table)."""
         self._last = None
         request = self.codec.request_for(routine, values)
         reply = self._exchange(request, time.monotonic() + self.timeout)
-        return _outputs_of(reply, request.args)
+        return outputs_of(reply, request.args)
 
     # -- the six measurement commands ---------------------------------------------
 

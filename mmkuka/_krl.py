@@ -219,7 +219,7 @@ class SessionCore:
     ) -> tuple[int, Mapping[str, FieldValue]]:
         """A reply as the KRL routine gives it: its status and outputs (0 on an error)."""
         if reply.ok:
-            self.last_error = None
+            self._slot().error = None  # (the last_error setter, one call shorter)
         else:
             self.last_error = MsrError(routine, reply.status, key_args(args))
             log.info("%s: server answered %s", routine, self.last_error)

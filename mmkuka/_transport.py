@@ -25,6 +25,7 @@ import errno
 import itertools
 import logging
 import os
+import select
 import socket
 import threading
 import time
@@ -93,14 +94,14 @@ _DEADLINE_SLACK_S = 0.002  # how far a wait may outlast the deadline rather than
 class Flags:
     """KUKA ``$FLAG[1..4096]``: booleans indexed from 1, all False at start.
 
-    Thread-safe; each session has its own set.
+    Thread-safe without a lock: every change is one operation on a set of ints, which
+    is atomic. Each session has its own set.
     """
 
     SIZE = 4096
 
     def __init__(self) -> None:
         self._on: set[int] = set()
-        self._lock = threading.Lock()
 
     def _check(self, index: int) -> None:
         if isinstance(index, bool) or not isinstance(index, int) or not 1 <= index <= self.SIZE:
@@ -111,22 +112,12 @@ class Flags:
         return index in self._on
 
     def __setitem__(self, index: int, value: bool) -> None:
-        if type(index) is not int or not 1 <= index <= self.SIZE:  # hot path: set per call
+        if type(index) is not int or not 1 <= index <= self.SIZE:
             self._check(index)
-        with self._lock:
-            if value:
-                self._on.add(index)
-            else:
-                self._on.discard(index)
-
-    def _update(self, on: int | None, off: tuple[int | None, ...] = ()) -> None:
-        """Set one flag and clear others under one lock (the transport's hot path;
-        the indexes were checked when the transport was made)."""
-        with self._lock:
-            if on is not None:
-                self._on.add(on)
-            for index in off:
-                self._on.discard(index)
+        if value:
+            self._on.add(index)
+        else:
+            self._on.discard(index)
 
     def __repr__(self) -> str:
         return f"Flags(on={sorted(self._on)})"
@@ -191,7 +182,7 @@ class Link:
         peer: ``host:port``.
     """
 
-    __slots__ = ("_fresh", "_sock", "_timeout", "_transport", "conn", "id", "peer")
+    __slots__ = ("_poll", "_sock", "_timeout", "_transport", "conn", "id", "peer")
 
     def __init__(self, transport: Transport, sock: socket.socket) -> None:
         self._transport = transport
@@ -201,9 +192,33 @@ class Link:
         )
         self.id = next(_connection_ids)
         self.peer = transport.peer
-        self._fresh = True  # nothing sent on it yet
         self._timeout = sock.gettimeout() or 0.0  # what the socket waits at most, per call
-        transport._opened(self)
+        if transport._alive_flag is not None:
+            transport._flags_on.add(transport._alive_flag)  # type: ignore[union-attr]
+        if transport._listening:
+            transport._notify("open", self, None, b"")
+        self._take_unasked(sock)
+
+    def _take_unasked(self, sock: socket.socket) -> None:
+        """Take what the server sent on the fresh connection before any request.
+
+        Such bytes (a banner, a stale reply) would be read as the reply; the connection
+        then refuses to send (a RemoteProtocolError naming them). One look without
+        waiting, at once; a reused persistent link is looked at by :meth:`reusable`.
+        """
+        # A poll() that finds nothing costs half a read() that fails with EAGAIN (no
+        # exception to build), works for any descriptor number (select() does not
+        # past 1023) and leaves the socket's timeout alone.
+        poll = self._poll = select.poll()
+        poll.register(sock, select.POLLIN)
+        if not poll.poll(0):
+            return  # nothing there: the usual case
+        try:
+            early = os.read(sock.fileno(), _READ_SIZE)  # the descriptor is non-blocking
+        except OSError:  # a reset: the send reports it
+            return
+        if early:
+            self.conn.receive_data(early)
 
     @property
     def closed(self) -> bool:
@@ -220,18 +235,10 @@ class Link:
         if sock is None or not self.conn.reusable:
             return False
         try:
-            # A non-blocking peek works for any descriptor number (select() does not
-            # past 1023); the next send sets its own timeout again. (An asyncio
-            # socket is non-blocking already: no fcntl calls for it.)
-            if sock.gettimeout() != 0:
-                sock.settimeout(0)
-            self._timeout = 0.0
-            sock.recv(1, socket.MSG_PEEK)
-        except BlockingIOError:  # nothing to read: the healthy, usual case
-            return True
+            ready = self._poll.poll(0)
         except OSError:
             return False
-        return False  # b"": the peer closed; bytes: something unasked arrived
+        return not ready  # readable: the peer closed, reset or sent something unasked
 
     def exchange(self, request: Request, deadline: float) -> Reply:
         """Send ``request`` and return its reply, before ``deadline``.
@@ -241,60 +248,41 @@ class Link:
             RemoteProtocolError: the reply (or something before it) breaks the protocol.
             CommunicationError: send or receive failed, or the peer closed first.
         """
-        if self._fresh:
-            self._look_before_sending()
         return self._exchange(self.conn.send(request), request, deadline)
 
     def exchange_line(self, data: bytes, routine: str | None, deadline: float) -> Reply:
         """Send a line as it is (``mmkuka send``); the reply is decoded as ``routine``'s
         or, for None, by its own command code. Raises as :meth:`exchange`."""
-        if self._fresh:
-            self._look_before_sending()
         return self._exchange(self.conn.send_raw(data, routine), None, deadline)
-
-    def _look_before_sending(self) -> None:
-        """On a fresh connection, take what the server sent unasked (a banner).
-
-        Such bytes would be read as the reply; the connection then refuses to send
-        (a RemoteProtocolError naming them). One non-blocking read; a reused
-        persistent connection was checked by :meth:`reusable` instead.
-        """
-        sock = self._sock
-        self._fresh = False
-        if sock is None:
-            return
-        try:
-            # The descriptor of a socket with a timeout is non-blocking: one read()
-            # answers at once (socket.recv would poll first, up to the timeout).
-            early = os.read(sock.fileno(), _READ_SIZE)
-        except OSError:  # nothing there (the usual case), or a fault the send reports
-            return
-        if early:
-            self.conn.receive_data(early)
 
     def _exchange(self, data: bytes, request: Request | None, deadline: float) -> Reply:
         """The blocking I/O loop: send ``data``, then receive until the reply is held."""
         sock = self._sock
         if sock is None:
             raise CommunicationError(f"connection {self.id} to {self.peer} is closed")
-        self.outgoing(data, request)
+        conn = self.conn
+        # Asked once per exchange: with no trace and no wire log (the usual case), the
+        # received bytes go straight to the connection.
+        watched = self._transport._listening or wire_log.isEnabledFor(logging.DEBUG)
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            conn.send_failed()
+            raise ReplyTimeout(f"deadline passed before sending to {self.peer}")
         try:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise ReplyTimeout(f"deadline passed before sending to {self.peer}")
-            if not self._timeout:
-                # A reused socket was peeked at without a timeout. (A fresh one keeps
-                # its connect timeout: a request of a few bytes into an empty socket
-                # buffer does not wait, and the receive below keeps the deadline.)
+            if not 0 < self._timeout <= remaining + _DEADLINE_SLACK_S:
                 sock.settimeout(remaining)
                 self._timeout = remaining
             sock.sendall(data)
-        except TimeoutError:
-            self.conn.send_failed()
-            raise ReplyTimeout(f"send to {self.peer} timed out") from None
-        except OSError as exc:
-            self.conn.send_failed()
+        except OSError as exc:  # TimeoutError included
+            conn.send_failed()
+            if watched:
+                self.outgoing(data, request)  # the trace shows what was being sent
+            if isinstance(exc, TimeoutError):
+                raise ReplyTimeout(f"send to {self.peer} timed out") from None
             raise CommunicationError(f"send to {self.peer} failed: {exc}") from exc
+        if watched:
+            # After the send, not before: this is done while the server works.
+            self.outgoing(data, request)
         while True:  # nothing is held after a send: receive first, then look
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -310,8 +298,7 @@ class Link:
                 continue  # the loop re-checks the deadline and raises ReplyTimeout
             except OSError as exc:
                 raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
-            self.incoming(chunk)
-            reply = self.next_reply()
+            reply = self.received(chunk, watched)
             if reply is not None:
                 return reply
 
@@ -324,6 +311,19 @@ class Link:
         transport = self._transport
         if transport._listening:
             transport._notify("request", self, request or Request("?", 0, {}, data), data)
+
+    def received(self, chunk: bytes, watched: bool) -> Reply | None:
+        """Take received bytes (``b""``: the peer closed); the reply once it is complete.
+
+        ``watched``: a listener or the wire log wants the event (asked once per
+        exchange; unwatched bytes go straight to the connection). Raises as
+        :meth:`incoming` and :meth:`next_reply`.
+        """
+        if watched:
+            self.incoming(chunk)
+        else:
+            self.conn.receive_data(chunk)
+        return self.next_reply()
 
     def next_reply(self) -> Reply | None:
         """The reply once a complete one is held; None while more bytes are needed.
@@ -344,7 +344,7 @@ class Link:
         if isinstance(event, Reply):
             if transport._recv_flag is not None and self.conn.has_record():
                 # The record is read now; the flag is on only while another waits.
-                transport.flags._update(transport._recv_flag)  # type: ignore[union-attr]
+                transport._flags_on.add(transport._recv_flag)  # type: ignore[union-attr]
             if transport._listening:
                 transport._notify("reply", self, event, event.raw)
             return event
@@ -399,7 +399,10 @@ class Link:
         try:
             sock.close()
         finally:
-            transport._closed(self)
+            if transport._flags_down:
+                transport._flags_on.difference_update(transport._flags_down)  # type: ignore[union-attr]
+            if transport._listening:
+                transport._notify("close", self, None, b"")
 
 
 _L = TypeVar("_L", bound=Link)
@@ -475,6 +478,9 @@ class Transport:
         self._literal = _literal_address(host, port)
         self._alive_flag = alive_flag if flags is not None else None
         self._recv_flag = recv_flag if flags is not None else None
+        # The flag set itself, for the links' one-operation updates (see Flags).
+        self._flags_on = flags._on if flags is not None else None
+        self._flags_down = tuple(f for f in (self._alive_flag, self._recv_flag) if f is not None)
         self._listening = observer is not None or listener is not None
 
     # -- events ---------------------------------------------------------------------
@@ -505,18 +511,6 @@ class Transport:
     ) -> None:
         if self.observer is not None and (kind != "error" or data):
             self.observer(self._OBSERVED[kind], link.id, link.peer, data)
-
-    def _opened(self, link: Link) -> None:
-        if self.flags is not None:
-            self.flags._update(self._alive_flag)
-        if self._listening:
-            self._notify("open", link, None, b"")
-
-    def _closed(self, link: Link) -> None:
-        if self.flags is not None:
-            self.flags._update(None, (self._alive_flag, self._recv_flag))
-        if self._listening:
-            self._notify("close", link, None, b"")
 
     # -- connecting -----------------------------------------------------------------
 
@@ -643,7 +637,9 @@ class Transport:
 
     def _take_link(self, deadline: float) -> Link:
         link, self._link = self._link, None
-        return kept(link) or Link(self, self._connect(deadline))
+        if link is not None and kept(link) is not None:
+            return link
+        return Link(self, self._connect(deadline))
 
     def _put_back(self, link: Link, healthy: bool) -> None:
         if healthy and self.persistent:

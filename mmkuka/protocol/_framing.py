@@ -140,8 +140,10 @@ class LineBuffer:
     __slots__ = ("_buf", "_eof", "_eos", "_lead", "_limit", "_max_eos", "_scan")
 
     def __init__(self, eos: Sequence[bytes] = DEFAULT_EOS, limit: int = 65534) -> None:
-        # One buffer per connection: the end strings are prepared once per distinct set.
-        self._eos, self._max_eos = _prepared_eos(eos)
+        # One buffer per connection: the end strings are prepared once per distinct set
+        # (looked up here first: a buffer is made for every per-command connection).
+        prepared = _PREPARED.get(eos) if type(eos) is tuple else None
+        self._eos, self._max_eos = prepared or _prepared_eos(eos)
         if limit < 1:
             raise ValueError(f"limit={limit!r} must be >= 1")
         self._limit = limit

@@ -183,7 +183,8 @@ class Connection:
             if self._relay:
                 self._asked.append(event.routine)
                 return event.raw or self.codec.encode_request(event.routine, event.args)
-            self._check_can_send(event.routine)
+            if self._failed or self.closed or self._asked or self._early:
+                self._check_can_send(event.routine)  # raises
             data = event.raw or self.codec.encode_request(event.routine, event.args)
             self._asked.append(event.routine)
             return data
@@ -217,6 +218,7 @@ class Connection:
         self._asked.append(routine)
 
     def _check_can_send(self, what: str) -> None:
+        """Raise if nothing may be sent now (the robot's state checks, in one place)."""
         if self._failed or self.closed:
             raise LocalProtocolError(f"{what}: the connection is closed or failed")
         if self._asked:

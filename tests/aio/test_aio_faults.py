@@ -45,7 +45,7 @@ from scripted_server import (
     reply,
 )
 
-from mmkuka import CommunicationError, FailedCount, ReplyTimeout
+from mmkuka import CommunicationError, FailedCount, RemoteProtocolError, ReplyTimeout
 from mmkuka._transport import Transport
 from mmkuka.aio import AsyncClient, AsyncKrlSession
 from mmkuka.protocol import Reply, default_codec
@@ -301,3 +301,34 @@ def test_any_reply_stream_gives_a_reply_or_a_communication_error(
                 assert isinstance(result, Reply) and result.routine == "MSR_End_Measure"
 
         run(body())
+
+
+def test_a_banner_before_the_request_is_refused_and_nothing_is_sent(
+    make_server: MakeServer,
+) -> None:
+    """The async counterpart of tests/client/test_untrusted_replies.py's banner case."""
+    server = make_server([Send(b"803,8102,0,5,5,5\r\n"), ReadLine(timeout=1.0), Silence()])
+
+    def slow_open(event: str, conn: int, peer: str, data: bytes) -> None:
+        # Hold the robot between connect and send long enough for the banner to land.
+        if event == "open":
+            time.sleep(0.2)
+
+    async def body() -> tuple[object, BaseException | None]:
+        from mmkuka.aio import MM_Init_Socket
+
+        session = await MM_Init_Socket(
+            "XML_Kuka_MSR", 20, 30, 1.0, host=HOST, port=server.port, observer=slow_open
+        )
+        try:
+            return tuple(await session.MSR_End_Measure(1)), session.last_error
+        finally:
+            await session.close()
+
+    out, error = run(body())
+    assert out == FAIL_OUT
+    assert isinstance(error, RemoteProtocolError)
+    assert "before any request was sent" in str(error) and "was not sent" in str(error)
+    assert error.raw == b"803,8102,0,5,5,5\r\n"
+    time.sleep(0.1)
+    assert server.lines == []  # the measurement command never went out
