@@ -41,15 +41,19 @@ from typing import NoReturn
 import tenacity
 
 from mmkuka._errors import CommunicationError, ReplyTimeout
-from mmkuka._transport import Link, Transport, _DeadlinePassed, _retryable, kept, wire_log
+from mmkuka._transport import (
+    _NONBLOCK,
+    _NONBLOCKING_STREAM,
+    Link,
+    Transport,
+    _DeadlinePassed,
+    _retryable,
+    kept,
+    wire_log,
+)
 from mmkuka.protocol.codec import Reply, Request
 
 __all__ = ["AsyncLink", "AsyncTransport"]
-
-
-# Linux makes a socket non-blocking as it creates it: one system call fewer per connection.
-_NONBLOCK: int = getattr(socket, "SOCK_NONBLOCK", 0)
-_NONBLOCKING_STREAM = socket.SOCK_STREAM | _NONBLOCK
 
 
 def _said_by_the_os(exc: OSError) -> OSError:

@@ -30,8 +30,8 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
-from typing import Any, ClassVar, Protocol, TypeVar
+from contextlib import contextmanager, suppress
+from typing import Any, ClassVar, NoReturn, Protocol, TypeVar
 
 import attrs
 import tenacity
@@ -88,7 +88,6 @@ _RETRYABLE_ERRNOS = frozenset(
 )  # fmt: skip
 _connection_ids = itertools.count(1)
 _READ_SIZE = 4096  # replies are a few dozen bytes; a larger one takes more reads
-_DEADLINE_SLACK_S = 0.002  # how far a wait may outlast the deadline rather than re-arm
 
 
 class Flags:
@@ -170,6 +169,28 @@ def _literal_address(host: str, port: int) -> tuple[socket.AddressFamily, Any] |
     return None
 
 
+# Linux makes a socket non-blocking as it creates it: one system call fewer per connection.
+_NONBLOCK: int = getattr(socket, "SOCK_NONBLOCK", 0)
+_NONBLOCKING_STREAM = socket.SOCK_STREAM | _NONBLOCK
+
+
+def _connect_within(sock: socket.socket, address: Any, timeout: float) -> None:
+    """Connect the non-blocking ``sock`` to ``address`` within ``timeout`` seconds.
+
+    What ``sock.connect`` does with a timeout set, without the timeout's own system
+    calls. Raises the OS's error (``ConnectionRefusedError`` ...) or ``TimeoutError``.
+    """
+    error = sock.connect_ex(address)
+    if error in (errno.EINPROGRESS, errno.EAGAIN, errno.EWOULDBLOCK):
+        waiter = select.poll()
+        waiter.register(sock, select.POLLOUT)
+        if not waiter.poll(timeout * 1000.0):
+            raise TimeoutError("timed out")
+        error = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+    if error:
+        raise OSError(error, os.strerror(error))  # e.g. ConnectionRefusedError
+
+
 class Link:
     """One open TCP connection and its :class:`~mmkuka.protocol.Connection`.
 
@@ -182,7 +203,7 @@ class Link:
         peer: ``host:port``.
     """
 
-    __slots__ = ("_poll", "_sock", "_timeout", "_transport", "conn", "id", "peer")
+    __slots__ = ("_poll", "_sock", "_transport", "conn", "id", "peer")
 
     def __init__(self, transport: Transport, sock: socket.socket) -> None:
         self._transport = transport
@@ -192,7 +213,13 @@ class Link:
         )
         self.id = next(_connection_ids)
         self.peer = transport.peer
-        self._timeout = sock.gettimeout() or 0.0  # what the socket waits at most, per call
+        if sock.gettimeout() != 0:
+            sock.settimeout(0)  # non-blocking: every wait is a poll() bounded by the deadline
+        # One poll object per connection: it works for any descriptor number (select()
+        # does not past 1023) and looks without an exception to build when nothing is
+        # there (half the cost of a read() failing with EAGAIN).
+        self._poll = select.poll()
+        self._poll.register(sock, select.POLLIN)
         if transport._alive_flag is not None:
             transport._flags_on.add(transport._alive_flag)  # type: ignore[union-attr]
         if transport._listening:
@@ -206,15 +233,10 @@ class Link:
         then refuses to send (a RemoteProtocolError naming them). One look without
         waiting, at once; a reused persistent link is looked at by :meth:`reusable`.
         """
-        # A poll() that finds nothing costs half a read() that fails with EAGAIN (no
-        # exception to build), works for any descriptor number (select() does not
-        # past 1023) and leaves the socket's timeout alone.
-        poll = self._poll = select.poll()
-        poll.register(sock, select.POLLIN)
-        if not poll.poll(0):
+        if not self._poll.poll(0):
             return  # nothing there: the usual case
         try:
-            early = os.read(sock.fileno(), _READ_SIZE)  # the descriptor is non-blocking
+            early = sock.recv(_READ_SIZE)
         except OSError:  # a reset: the send reports it
             return
         if early:
@@ -264,43 +286,70 @@ class Link:
         # Asked once per exchange: with no trace and no wire log (the usual case), the
         # received bytes go straight to the connection.
         watched = self._transport._listening or wire_log.isEnabledFor(logging.DEBUG)
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
+        if deadline <= time.monotonic():
             conn.send_failed()
             raise ReplyTimeout(f"deadline passed before sending to {self.peer}")
         try:
-            if not 0 < self._timeout <= remaining + _DEADLINE_SLACK_S:
-                sock.settimeout(remaining)
-                self._timeout = remaining
-            sock.sendall(data)
-        except OSError as exc:  # TimeoutError included
-            conn.send_failed()
-            if watched:
-                self.outgoing(data, request)  # the trace shows what was being sent
-            if isinstance(exc, TimeoutError):
-                raise ReplyTimeout(f"send to {self.peer} timed out") from None
-            raise CommunicationError(f"send to {self.peer} failed: {exc}") from exc
+            # A request of a few dozen bytes into an idle connection goes out at once.
+            sent = sock.send(data)
+        except BlockingIOError:
+            sent = 0
+        except OSError as exc:
+            self._send_failed(exc, data, request, watched)
+        if sent != len(data):
+            self._send_rest(sock, data, sent, deadline, watched, request)
         if watched:
             # After the send, not before: this is done while the server works.
             self.outgoing(data, request)
-        while True:  # nothing is held after a send: receive first, then look
+        poll = self._poll.poll
+        while True:  # nothing is held after a send: wait, receive, then look
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise self.reply_late()
             try:
-                if not 0 < self._timeout <= remaining + _DEADLINE_SLACK_S:
-                    # Only when the socket's own timeout could outlast the deadline (a
-                    # timeout that ends sooner just takes another turn of the loop).
-                    sock.settimeout(remaining)
-                    self._timeout = remaining
+                if not poll(remaining * 1000.0):
+                    continue  # the loop re-checks the deadline and raises ReplyTimeout
                 chunk = sock.recv(_READ_SIZE)
-            except TimeoutError:
-                continue  # the loop re-checks the deadline and raises ReplyTimeout
+            except BlockingIOError:
+                continue
             except OSError as exc:
                 raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
             reply = self.received(chunk, watched)
             if reply is not None:
                 return reply
+
+    def _send_rest(
+        self,
+        sock: socket.socket,
+        data: bytes,
+        sent: int,
+        deadline: float,
+        watched: bool,
+        request: Request | None,
+    ) -> None:
+        """Send what the first send() did not take, waiting for room until ``deadline``."""
+        view = memoryview(data)[sent:]
+        waiter = select.poll()
+        waiter.register(sock, select.POLLOUT)
+        try:
+            while view:
+                with suppress(BlockingIOError):  # (the slow path: no need to save a call)
+                    view = view[sock.send(view) :]
+                remaining = deadline - time.monotonic()
+                if view and (remaining <= 0 or not waiter.poll(remaining * 1000.0)):
+                    raise TimeoutError("timed out")
+        except OSError as exc:
+            self._send_failed(exc, data, request, watched)
+
+    def _send_failed(
+        self, exc: OSError, data: bytes, request: Request | None, watched: bool
+    ) -> NoReturn:
+        self.conn.send_failed()
+        if watched:
+            self.outgoing(data, request)  # the trace shows what was being sent
+        if isinstance(exc, TimeoutError):
+            raise ReplyTimeout(f"send to {self.peer} timed out") from None
+        raise CommunicationError(f"send to {self.peer} failed: {exc}") from exc
 
     # -- the steps of an exchange, shared by the blocking loop and the asyncio one -----
 
@@ -522,10 +571,11 @@ class Transport:
         if literal is not None:
             # An IP address: what getaddrinfo would answer is known, so connect directly
             # (the KUKA way connects once per command; this is its hot path).
-            sock = socket.socket(literal[0], socket.SOCK_STREAM)
+            sock = socket.socket(literal[0], _NONBLOCKING_STREAM)
             try:
-                sock.settimeout(remaining)
-                sock.connect(literal[1])
+                if not _NONBLOCK:
+                    sock.setblocking(False)
+                _connect_within(sock, literal[1], remaining)
             except BaseException:
                 sock.close()
                 raise
