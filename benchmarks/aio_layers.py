@@ -12,6 +12,7 @@ way, for comparison. Nothing connects anywhere. Best of 5 rounds, µs per call.
 from __future__ import annotations
 
 import asyncio
+import select
 import socket
 import sys
 import time
@@ -48,7 +49,7 @@ class StubbedLoop(asyncio.SelectorEventLoop):
 
 
 class StubbedSocket:
-    """A blocking socket whose calls return at once (for the sync rows)."""
+    """A non-blocking socket whose calls return at once (for the sync rows)."""
 
     def __init__(self, *args: object) -> None:
         pass
@@ -56,17 +57,20 @@ class StubbedSocket:
     def settimeout(self, seconds: object) -> None:
         pass
 
-    def gettimeout(self) -> float:
-        return 5.0
-
-    def connect(self, address: object) -> None:
+    def setblocking(self, flag: bool) -> None:
         pass
+
+    def gettimeout(self) -> float:
+        return 0.0
+
+    def connect_ex(self, address: object) -> int:
+        return 0
 
     def setsockopt(self, *args: object) -> None:
         pass
 
-    def sendall(self, data: bytes) -> None:
-        pass
+    def send(self, data: bytes) -> int:
+        return len(data)
 
     def recv(self, n: int, *flags: int) -> bytes:
         return REPLY
@@ -80,6 +84,24 @@ class StubbedSocketModule:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(socket, name)
+
+
+class StubbedPoll:
+    """A poll object for a stubbed socket: nothing waiting on a fresh connection (a
+    zero timeout), the reply ready whenever the transport waits for it."""
+
+    def register(self, sock: object, events: int) -> None:
+        pass
+
+    def poll(self, timeout_ms: float) -> list[tuple[int, int]]:
+        return [(3, select.POLLIN)] if timeout_ms else []
+
+
+class StubbedSelectModule:
+    poll = StubbedPoll
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(select, name)
 
 
 def best(call: Callable[[], object]) -> float:
@@ -143,6 +165,7 @@ def main() -> int:
     finally:
         loop.close()
     sync_transport.socket = StubbedSocketModule()  # type: ignore[assignment]
+    sync_transport.select = StubbedSelectModule()  # type: ignore[assignment]
     client = mmkuka.Client(host="127.0.0.1", port=PORT, timeout=5)
     session = mmkuka.MM_Init_Socket(
         "XML_Kuka_MSR", 20, 30, 5, host="127.0.0.1", port=PORT, install=False
