@@ -710,18 +710,23 @@ class Transport:
             CommunicationError: send or receive failed.
             RemoteProtocolError: the reply breaks the protocol.
         """
-        # link() spelled out: this is every routine's path, and a generator-based
-        # context manager costs more than the rest of the bookkeeping together.
+        # link() spelled out, its helpers inlined: this is every routine's path, and
+        # each frame saved here is saved on every call.
         lock = self._lock
         if not lock.acquire(blocking=False):
             self._acquire(deadline)
         try:
-            link = self._take_link(deadline)
+            link, self._link = self._link, None
+            if link is None or kept(link) is None:
+                link = Link(self, self._connect(deadline))
             reply = None
             try:
-                reply = link.exchange(request, deadline)
+                reply = link._exchange(link.conn.send(request), request, deadline)
             finally:
-                self._put_back(link, reply is not None)
+                if reply is not None and self.persistent:
+                    self._link = link
+                else:
+                    link.close()
             return reply
         finally:
             lock.release()
