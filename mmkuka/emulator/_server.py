@@ -95,6 +95,7 @@ _CALIB_PARAMETER_ERROR = int(Status.CALIB_PARAMETER_ERROR)
 _OVERSIZE_DEFAULT = 70_000  # over the robot's largest BUFFSIZE (65534)
 _MEMO_SIZE = 4096  # distinct request lines (and replies) remembered; then forgotten at once
 _STOP_ROUNDS = 100  # bounded shutdown: loop turns given to connections to close
+_UNSET: Final[Any] = object()  # not asked for yet
 
 
 def _resolve(host: str, port: int) -> tuple[socket.AddressFamily, tuple[Any, ...]]:
@@ -353,6 +354,10 @@ class Emulator:
         # the next to expire and one timer serves them all.
         self._idle: dict[_Link, float] = {}
         self._idle_timer: asyncio.TimerHandle | None = None
+        # The loop's clock (``loop.time()``): asyncio's is time.monotonic, read at once.
+        self._clock: Callable[[], float] = time.monotonic
+        # The protocol for the next connection, made while the last reply travels.
+        self._spare: _Link | None = None
         self._delays = dict(self.cell.delays)
         # A flood of refusals must not become a flood of lines (see mmkuka._ratelimit).
         # (``log`` is the trace-file argument here; the module logger is named.)
@@ -515,6 +520,8 @@ class Emulator:
     def _run(self, sock: socket.socket) -> None:
         loop = self._new_loop()
         self._loop = loop
+        if type(loop).time is not asyncio.BaseEventLoop.time:  # uvloop: its own clock
+            self._clock = loop.time
         try:
             loop.run_until_complete(self._main(sock))
         except BaseException as exc:  # pragma: no cover - reported to start()
@@ -535,7 +542,7 @@ class Emulator:
         # asyncio calls listen(backlog) again (default 100): keep the backlog start() chose,
         # so a burst of connections is not dropped at SYN time.
         server = await loop.create_server(
-            lambda: _Link(self), sock=sock, backlog=min(self.max_connections, socket.SOMAXCONN)
+            self._new_link, sock=sock, backlog=min(self.max_connections, socket.SOMAXCONN)
         )
         self._ready.set()
         try:
@@ -557,6 +564,15 @@ class Emulator:
             if self._idle_timer is not None:
                 self._idle_timer.cancel()
             await server.wait_closed()
+
+    def _new_link(self) -> _Link:
+        """The protocol of a new connection: the one made while the last reply travelled
+        (a connection per KUKA command: nothing to make before this one's answer)."""
+        link = self._spare
+        if link is None:
+            return _Link(self)
+        self._spare = None
+        return link
 
     # -- inspection -------------------------------------------------------------------
 
@@ -725,6 +741,8 @@ class Emulator:
         fault: Fault | None,
         received_at: float,
     ) -> None:
+        """Record an exchange now (a fault's, a logged one): see :meth:`_Link._flush`
+        for the usual one, recorded as its reply is written."""
         if link.gone:  # nothing will be written
             reply = None
         replied_at = time.time() if reply is not None else None
@@ -732,22 +750,43 @@ class Emulator:
         # The request as received: RecordedExchange.request strips it when first read.
         exchange = (link.id, link.peername, raw, reply, routine, status, kind, received_at,
                     replied_at)  # fmt: skip
+        made = None
         with self._exchanges_lock:
+            if link.unrecorded:  # answered before this one, their replies not yet written
+                made = self._record(link, time.time())
             self._exchanges.append(exchange)
+        if made:
+            self._recorded(link, made)
+        self._recorded(link, (exchange,))
+
+    def _record(self, link: _Link, replied_at: float) -> list[tuple[Any, ...]]:
+        """Append the exchanges of ``link`` that wait for their replies to be written
+        (``_exchanges_lock`` held); returns them."""
+        made = [
+            (link.id, link.peername, raw, reply, routine, status, None, received_at, replied_at)
+            for raw, reply, routine, status, received_at in link.unrecorded
+        ]
+        link.unrecorded.clear()
+        self._exchanges.extend(made)
+        return made
+
+    def _recorded(self, link: _Link, made: Sequence[tuple[Any, ...]]) -> None:
+        """What follows an exchange recorded: the listeners, the INFO line."""
         if self.listeners:  # the web view: a RecordedExchange for it, made only then
-            recorded = _exchange(*exchange)
-            for listener in self.listeners:
-                listener(recorded)
+            for exchange in made:
+                recorded = _exchange(*exchange)
+                for listener in self.listeners:
+                    listener(recorded)
         if log.isEnabledFor(logging.INFO):
-            tag = f" [fault {fault.kind}]" if fault else ""
-            log.info(
-                "#%d %s: %s -> %s%s",
-                link.id,
-                link.peer,
-                raw.strip(PADDING).decode("latin-1"),
-                reply.strip().decode("latin-1") if reply is not None else "(no reply)",
-                tag,
-            )
+            for _, _, raw, reply, _, _, kind, _, _ in made:
+                log.info(
+                    "#%d %s: %s -> %s%s",
+                    link.id,
+                    link.peer,
+                    raw.strip(PADDING).decode("latin-1"),
+                    reply.strip().decode("latin-1") if reply is not None else "(no reply)",
+                    f" [fault {kind}]" if kind else "",
+                )
 
     def _mangle(
         self, fault: Fault, request: Request | None, error: RequestError | None, base: bytes
@@ -829,15 +868,19 @@ class Emulator:
         idle = self._idle
         if not new:
             idle.pop(link, None)
-        assert self._loop is not None
-        idle[link] = self._loop.time() + self.idle_timeout
+        idle[link] = self._clock() + self.idle_timeout
         if self._idle_timer is None:
-            self._idle_timer = self._loop.call_at(idle[next(iter(idle))], self._expire)
+            self._arm_idle()
+
+    def _arm_idle(self) -> None:
+        idle = self._idle
+        assert self._loop is not None
+        self._idle_timer = self._loop.call_at(idle[next(iter(idle))], self._expire)
 
     def _expire(self) -> None:
         loop = self._loop
         assert loop is not None
-        now = loop.time()
+        now = self._clock()
         idle = self._idle
         due = []
         while idle:
@@ -865,8 +908,8 @@ class _Link(asyncio.Protocol):
     # command, and setting fewer attributes per instance is measurably cheaper).
     transport: asyncio.Transport | None = None
     id = 0
-    peername: Any = None  # as the socket gives it; ``peer`` is its text, made when needed
-    _peer: str | None = None
+    _peername: Any = _UNSET  # as the transport gives it, asked for when first needed
+    _peer: str | None = None  # its text, made when needed
     gone = False  # a reply could not be delivered: the rest are not sent
     _backlog = b""  # read from the socket, not yet given to the connection
     _out = b""  # replies of the current slice, written at its end
@@ -884,6 +927,20 @@ class _Link(asyncio.Protocol):
     def __init__(self, emulator: Emulator) -> None:
         self._emu = emulator
         self.conn = Connection(Role.SERVER, emulator.codec, limit=emulator.buffer_limit)
+        # Exchanges answered whose replies wait in _out: (raw, reply, routine, status,
+        # received_at), recorded as the reply is written (see _flush).
+        self.unrecorded: list[tuple[bytes, bytes, str | None, int | None, float]] = []
+
+    @property
+    def peername(self) -> Any:
+        """The client's address as the transport gives it (asked for once, after the
+        first reply is written or when a log needs it)."""
+        peername = self._peername
+        if peername is _UNSET:
+            transport = self.transport
+            peername = transport.get_extra_info("peername") if transport is not None else None
+            self._peername = peername
+        return peername
 
     @property
     def peer(self) -> str:
@@ -899,7 +956,6 @@ class _Link(asyncio.Protocol):
         self.transport = transport  # type: ignore[assignment]
         emu = self._emu
         self.id = next(emu._conn_ids)
-        self.peername = transport.get_extra_info("peername")
         emu._links.add(self)
         if emu._tracer is not None:
             emu._log("event", self.id, self.peer, "open")
@@ -918,7 +974,10 @@ class _Link(asyncio.Protocol):
             return
         emu._connections += 1
         self._counted = True
-        emu._watch(self, new=True)
+        idle = emu._idle  # emu._watch(self, new=True), inline: before the first answer
+        idle[self] = emu._clock() + emu.idle_timeout
+        if emu._idle_timer is None:
+            emu._arm_idle()
 
     def data_received(self, data: bytes) -> None:
         if self._closing:
@@ -937,6 +996,8 @@ class _Link(asyncio.Protocol):
             return
         if self._wait is None and self._next is None:
             self._work()
+        if self._peername is _UNSET:  # no reply written yet (a delay): while it is here
+            self._peername = self.transport.get_extra_info("peername")  # type: ignore[union-attr]
 
     def eof_received(self) -> bool:
         self._eof = True
@@ -947,12 +1008,13 @@ class _Link(asyncio.Protocol):
                 self._work()  # what is held first
             else:
                 self._ended_by_client()  # nothing held (the usual case)
-        return True  # keep the transport: the replies to what was received still go out
+        # Keep the transport while replies to what was received may still go out; once
+        # this side closed, False lets the transport finish closing (no second step).
+        return not self._closing
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._lost = self._eof = True
-        emu = self._emu
-        emu._idle.pop(self, None)
+        self._emu._idle.pop(self, None)
         if self._note is None:  # not ended by this side: the client went away
             self._note = f"reset by the client: {exc}" if exc is not None else "client gone"
         if self._closing:
@@ -1023,14 +1085,17 @@ class _Link(asyncio.Protocol):
                 log.exception("connection %d from %s failed", self.id, self.peer)
                 self._failed()
                 break
-            if self._out and not conn.pending:
+            if (self._out or self.unrecorded) and not conn.pending:
                 # Nothing more held (a lone request, the usual case): the reply goes out
                 # now, and the bookkeeping below is done while it travels.
                 self._flush()
-        if answered and not self._lost:
-            self._emu._watch(self)
-        if self._out:
+        if self._out or self.unrecorded:
             self._flush()
+        emu = self._emu
+        if answered and not self._lost:
+            emu._watch(self)
+        if emu._spare is None:  # the next connection's protocol, made while this travels
+            emu._spare = _Link(emu)
 
     def _feed(self, data: bytes) -> None:
         """Give the connection what fits under the buffer limit; hold the rest unread."""
@@ -1076,10 +1141,12 @@ class _Link(asyncio.Protocol):
                 delay,
             )
             return
-        emu._remember(self, raw, data, routine, status, None, received_at)
         if emu._tracer is None and not self.gone:  # the usual case, in short
+            # Recorded as the reply is written (_flush), not before: the reply first.
+            self.unrecorded.append((raw, data, routine, status, received_at))
             self._out += data
         else:
+            emu._remember(self, raw, data, routine, status, None, received_at)
             self._send(data, reply, routine)
 
     def _answer_slowly(self, x: _Answer, delay: float | None) -> None:
@@ -1169,9 +1236,25 @@ class _Link(asyncio.Protocol):
         self._out += data
 
     def _flush(self) -> None:
-        if self._out:
-            data, self._out = self._out, b""
-            self._write(data)
+        """Write the replies queued, then record their exchanges.
+
+        The exchanges lock is held from before the write until they are recorded: a
+        thread that reads :attr:`Emulator.exchanges` once its client holds a reply
+        finds that reply's exchange, as when it was recorded before the write.
+        """
+        unrecorded = self.unrecorded
+        if not unrecorded:
+            if self._out:
+                data, self._out = self._out, b""
+                self._write(data)
+            return
+        emu = self._emu
+        with emu._exchanges_lock:
+            if self._out:
+                data, self._out = self._out, b""
+                self._write(data)
+            made = emu._record(self, time.time())
+        emu._recorded(self, made)
 
     def _write(self, data: bytes) -> bool:
         """Hand ``data`` to the transport; False (the connection marked gone) if the
@@ -1222,6 +1305,7 @@ class _Link(asyncio.Protocol):
             self._note = "reply not taken"
             self.gone = True
             self._out = b""
+            self._flush()  # the exchanges answered are still recorded
             assert self.transport is not None
             # Abort (no more waiting on this peer); the requests held are still executed.
             self.transport.abort()
@@ -1291,6 +1375,8 @@ class _Link(asyncio.Protocol):
         if self._finished:
             return
         self._finished = True
+        if self.unrecorded:  # (not expected: every path out flushes)
+            self._flush()
         emu = self._emu
         emu._links.discard(self)
         if self._counted:
