@@ -762,11 +762,18 @@ class Emulator:
     def _record(self, link: _Link, replied_at: float) -> list[tuple[Any, ...]]:
         """Append the exchanges of ``link`` that wait for their replies to be written
         (``_exchanges_lock`` held); returns them."""
+        unrecorded = link.unrecorded
+        if len(unrecorded) == 1:  # the usual case
+            raw, reply, routine, status, received_at = unrecorded.pop()
+            exchange = (link.id, link.peername, raw, reply, routine, status, None, received_at,
+                        replied_at)  # fmt: skip
+            self._exchanges.append(exchange)
+            return [exchange]
         made = [
             (link.id, link.peername, raw, reply, routine, status, None, received_at, replied_at)
-            for raw, reply, routine, status, received_at in link.unrecorded
+            for raw, reply, routine, status, received_at in unrecorded
         ]
-        link.unrecorded.clear()
+        unrecorded.clear()
         self._exchanges.extend(made)
         return made
 
@@ -1254,7 +1261,8 @@ class _Link(asyncio.Protocol):
                 data, self._out = self._out, b""
                 self._write(data)
             made = emu._record(self, time.time())
-        emu._recorded(self, made)
+        if emu.listeners or log.isEnabledFor(logging.INFO):
+            emu._recorded(self, made)
 
     def _write(self, data: bytes) -> bool:
         """Hand ``data`` to the transport; False (the connection marked gone) if the
@@ -1358,7 +1366,8 @@ class _Link(asyncio.Protocol):
             self._next = None
         if self._wait is not None and self._wait is not asyncio.current_task():
             self._wait.cancel()
-        self._flush()
+        if self._out or self.unrecorded:
+            self._flush()
         if self._lost:
             self._finish()
         else:

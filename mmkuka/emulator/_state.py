@@ -427,10 +427,16 @@ class CellState:
         self.strict: bool = cell.strict if strict is None else strict
         """Whether strict mode is on (see the module docstring)."""
         self._success = {r: c.success for r, c in profile.commands.items()}
+        self._success_measure = self._success.get("MSR_Measure_Feature", 0)
         self._max_history = max_history
         self._lock = threading.RLock()
-        # (part ID, Index_Num) -> the results of its items with a fixed deviation
-        self._fixed: dict[tuple[int, int], tuple[ItemResult, ...]] = {}
+        # (part ID, Index_Num) -> the results of its items with a fixed deviation, and
+        # when no item has a random one, the ((feature, item name), result) pairs a
+        # measurement stores (made once, stored with one dict update)
+        self._fixed: dict[
+            tuple[int, int],
+            tuple[tuple[ItemResult, ...], tuple[tuple[tuple[int, str], ItemResult], ...] | None],
+        ] = {}
         self.sink: Callable[[PartRecord], None] | None = None
         """Called with every record as it enters the history, under the state lock and
         before the reply is encoded (the emulator's history file appends it here, so a
@@ -694,10 +700,21 @@ class CellState:
             return _NO_FEATURE, {}
         if feature.status is not None:
             return feature.status, {}
-        fixed = self._fixed.get((part.part_id, index))
-        if fixed is None:  # the results of fixed deviations, made once (CPU and memory)
+        made = self._fixed.get((part.part_id, index))
+        if made is None:  # the results of fixed deviations, made once (CPU and memory)
             fixed = tuple(_result(index, item, item.deviation) for item in feature.items)
-            self._fixed[(part.part_id, index)] = fixed
+            pairs = None
+            if all(item.random is None for item in feature.items):
+                pairs = tuple(
+                    ((index, item.name), result)
+                    for item, result in zip(feature.items, fixed, strict=True)
+                )
+            made = self._fixed[(part.part_id, index)] = (fixed, pairs)
+        fixed, pairs = made
+        if pairs is not None:  # no random deviation: the same results every time
+            task.items.update(pairs)
+            task.features[index] = None
+            return self._success_measure, {}
         for item, result in zip(feature.items, fixed, strict=True):
             if item.random is not None:
                 rng = _rng(
