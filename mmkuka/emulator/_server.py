@@ -356,6 +356,10 @@ class Emulator:
         self._idle_timer: asyncio.TimerHandle | None = None
         # The loop's clock (``loop.time()``): asyncio's is time.monotonic, read at once.
         self._clock: Callable[[], float] = time.monotonic
+        # asyncio's transports keep the peer's address from their start, so it is asked
+        # for when first needed (after the first reply); uvloop's ask the socket, which
+        # may be closed by then: asked for as the connection opens.
+        self._peer_at_once = False
         # The protocol for the next connection, made while the last reply travels.
         self._spare: _Link | None = None
         self._delays = dict(self.cell.delays)
@@ -520,8 +524,9 @@ class Emulator:
     def _run(self, sock: socket.socket) -> None:
         loop = self._new_loop()
         self._loop = loop
-        if type(loop).time is not asyncio.BaseEventLoop.time:  # uvloop: its own clock
+        if not isinstance(loop, asyncio.BaseEventLoop):  # uvloop
             self._clock = loop.time
+            self._peer_at_once = True
         try:
             loop.run_until_complete(self._main(sock))
         except BaseException as exc:  # pragma: no cover - reported to start()
@@ -940,8 +945,8 @@ class _Link(asyncio.Protocol):
 
     @property
     def peername(self) -> Any:
-        """The client's address as the transport gives it (asked for once, after the
-        first reply is written or when a log needs it)."""
+        """The client's address as the transport gives it (asked for once; see
+        ``Emulator._peer_at_once``)."""
         peername = self._peername
         if peername is _UNSET:
             transport = self.transport
@@ -963,6 +968,8 @@ class _Link(asyncio.Protocol):
         self.transport = transport  # type: ignore[assignment]
         emu = self._emu
         self.id = next(emu._conn_ids)
+        if emu._peer_at_once:
+            self._peername = transport.get_extra_info("peername")
         emu._links.add(self)
         if emu._tracer is not None:
             emu._log("event", self.id, self.peer, "open")
@@ -1003,8 +1010,6 @@ class _Link(asyncio.Protocol):
             return
         if self._wait is None and self._next is None:
             self._work()
-        if self._peername is _UNSET:  # no reply written yet (a delay): while it is here
-            self._peername = self.transport.get_extra_info("peername")  # type: ignore[union-attr]
 
     def eof_received(self) -> bool:
         self._eof = True
