@@ -254,7 +254,8 @@ class Emulator:
     Attributes:
         event_loop: the event loop serving, ``"uvloop"`` or ``"asyncio"``.
         listeners: callables run on the event loop with every
-            :class:`RecordedExchange` as it is recorded (before its reply is written).
+            :class:`RecordedExchange` as it is recorded (the usual one just after its
+            reply is handed to the socket, in the same loop callback).
             They must be quick and must not raise: the web view's only appends.
         web: the :class:`~mmkuka.emulator._web.WebView`, or None without ``web``.
 
@@ -788,7 +789,10 @@ class Emulator:
             for exchange in made:
                 recorded = _exchange(*exchange)
                 for listener in self.listeners:
-                    listener(recorded)
+                    try:
+                        listener(recorded)
+                    except Exception:  # its reply is sent: the connection goes on
+                        log.exception("emulator listener %r failed", listener)
         if log.isEnabledFor(logging.INFO):
             for _, _, raw, reply, _, _, kind, _, _ in made:
                 log.info(

@@ -564,7 +564,8 @@ class CellState:
             if self._active is None:
                 return _NO_PROJECT, {}
             part = self.cell.parts.get(int(args[PART_ID_PARAM[routine]]))
-            if part is None or not part.in_project(self._active):
+            # part.in_project(self._active), inline (every request passes here)
+            if part is None or (part.projects is not None and self._active not in part.projects):
                 return _NO_PART, {}
             return handler(self, part, args)
 

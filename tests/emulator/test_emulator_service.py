@@ -302,3 +302,41 @@ def test_a_robot_is_served_while_20_clients_pipeline_4_mib_each(
     worst = sorted(latencies)[-1]
     record_property("robot_max_latency_ms", round(worst * 1000, 1))
     print(f"robot per-command latency under the flood ({loop_name}): max {worst * 1000:.1f} ms")
+
+
+# -- what a reply's exchange promises ---------------------------------------------------
+
+
+def test_a_reply_held_by_the_client_has_its_exchange_recorded(loop_name: str) -> None:
+    # The usual reply is written before its exchange is recorded (the lock held across):
+    # a client thread that holds the reply must still find it, a connection per command.
+    with Emulator(host=HOST, loop=loop_name) as emulator:
+        for n in range(1, 201):
+            with socket.create_connection(emulator.address, timeout=5) as sock:
+                sock.sendall(REQUEST)
+                assert sock.recv(64) == REPLY
+            exchanges = emulator.exchanges
+            assert len(exchanges) == n
+            last = exchanges[-1]
+            assert (last.request, last.reply, last.status) == (REQUEST[:-2], REPLY, 8105)
+            assert last.received_at <= last.replied_at  # type: ignore[operator]
+            assert last.peer.startswith(f"{HOST}:")
+
+
+def test_listeners_see_every_exchange_and_one_that_raises_costs_no_reply(
+    loop_name: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    seen: list[bytes] = []
+
+    def broken(exchange: server.RecordedExchange) -> None:
+        raise RuntimeError("listener bug")
+
+    with Emulator(host=HOST, loop=loop_name) as emulator:
+        emulator.listeners.append(lambda x: seen.append(x.request))
+        emulator.listeners.append(broken)
+        with socket.create_connection(emulator.address, timeout=5) as sock:
+            for _ in range(3):
+                sock.sendall(REQUEST)
+                assert sock.recv(64) == REPLY
+    assert seen == [REQUEST[:-2]] * 3
+    assert "listener" in caplog.text and "listener bug" in caplog.text
