@@ -362,36 +362,32 @@ class Link:
             transport._notify("request", self, request or Request("?", 0, {}, data), data)
 
     def received(self, chunk: bytes, watched: bool) -> Reply | None:
-        """Take received bytes (``b""``: the peer closed); the reply once it is complete.
+        """Take received bytes (``b""``: the peer closed); the reply once it is complete,
+        None while more bytes are needed.
 
-        ``watched``: a listener or the wire log wants the event (asked once per
-        exchange; unwatched bytes go straight to the connection). Raises as
-        :meth:`incoming` and :meth:`next_reply`.
-        """
-        if watched:
-            self.incoming(chunk)
-        else:
-            self.conn.receive_data(chunk)
-        return self.next_reply()
-
-    def next_reply(self) -> Reply | None:
-        """The reply once a complete one is held; None while more bytes are needed.
+        ``watched``: a listener or the wire log wants the events (asked once per
+        exchange; unwatched bytes go straight to the connection).
 
         Raises:
             RemoteProtocolError: what was received breaks the protocol.
             CommunicationError: the peer closed before replying.
         """
+        conn = self.conn
         transport = self._transport
         try:
-            event = self.conn.next_event()
+            if watched:
+                self.incoming(chunk)
+            else:
+                conn.receive_data(chunk)
+            event = conn.next_event()
         except RemoteProtocolError as exc:
             if transport._listening:
                 transport._notify("error", self, exc, exc.raw)
             raise
         if event is NEED_DATA:
             return None
-        if isinstance(event, Reply):
-            if transport._recv_flag is not None and self.conn.has_record():
+        if type(event) is Reply:
+            if transport._recv_flag is not None and conn.has_record():
                 # The record is read now; the flag is on only while another waits.
                 transport._flags_on.add(transport._recv_flag)  # type: ignore[union-attr]
             if transport._listening:
@@ -410,12 +406,7 @@ class Link:
         transport = self._transport
         if not chunk and transport._listening:
             transport._notify("eof", self, None, b"")
-        try:
-            self.conn.receive_data(chunk)
-        except RemoteProtocolError as exc:
-            if transport._listening:
-                transport._notify("error", self, exc, exc.raw)
-            raise
+        self.conn.receive_data(chunk)  # an error is reported by received()
 
     def reply_late(self) -> ReplyTimeout:
         """The error for a reply not complete at the deadline (``raw``: the bytes held)."""
@@ -717,7 +708,10 @@ class Transport:
             self._acquire(deadline)
         try:
             link, self._link = self._link, None
-            if link is None or kept(link) is None:
+            if link is None or not link.reusable():
+                if link is not None:  # kept(), inline
+                    log.info("persistent connection to %s is stale; reconnecting", link.peer)
+                    link.close()
                 link = Link(self, self._connect(deadline))
             reply = None
             try:
