@@ -584,9 +584,12 @@ def init_socket(table: Table, address: tuple[str, int], runs: int, first_ns: flo
     )  # fmt: skip
 
 
-def layer_pairs(table: Table, address: tuple[str, int], calls: int, budget: float) -> None:
-    pooled = {False: Side(raw_per_command(address)), True: Side(raw_per_command(address))}
-    results: list[tuple[str, Side, Side, float]] = []
+Result = tuple[str, "Side", "Side", float]  # (row label, baseline, candidate, target)
+
+
+def layer_pairs(address: tuple[str, int], calls: int, budget: float) -> list[Result]:
+    """KRL and Client, per-command and persistent, each against the raw client."""
+    results: list[Result] = []
     for persistent in (False, True):
         mode = "persistent" if persistent else "per-command"
         for layer in ("KRL", "Client"):
@@ -607,22 +610,49 @@ def layer_pairs(table: Table, address: tuple[str, int], calls: int, budget: floa
                 else:
                     cand = Side(client_call(stack.enter_context(client(address, persistent))))
                 interleaved(base, cand, calls, budget)
-            pooled[persistent].ns += base.ns
-            pooled[persistent].cpu_ns += base.cpu_ns
             results.append((f"{layer} {mode}", base, cand, limit))
-    for persistent in (False, True):
-        mode = "persistent" if persistent else "per-command"
-        side = pooled[persistent]
+    return results
+
+
+def client_rounds(
+    table: Table,
+    cpus: set[int] | None,
+    calls: int,
+    rounds: int,
+    budget: float,
+    tw: tuple[int, float],
+) -> None:
+    """The client layers (sync and asyncio) against their floors: A/B pairs in rounds,
+    each with a fresh minimal server process and TIME_WAIT settled first; the median
+    of the per-round ratios reported."""
+    groups: dict[str, Rounds] = {}
+    floors: dict[str, list[Side]] = {}
+    waits: list[int | None] = []
+    for number in range(rounds):
+        waits.append(settle_time_wait(*tw))
+        log(f"   round {number + 1}/{rounds} (TIME_WAIT {waits[-1]})")
+        with Server("minimal", cpus=cpus) as minimal:
+            results = layer_pairs(minimal.address, calls, budget)
+            results += aio_pairs(minimal.address, calls, budget)
+        for label, base, cand, limit in results:
+            floor = "aio baseline" if label.startswith("aio") else "baseline"
+            mode = "persistent" if label.endswith("persistent") else "per-command"
+            floors.setdefault(f"{floor} {mode}", []).append(base)
+            groups.setdefault(label, Rounds(label, floor, limit, cpu_of="client")).add(base, cand)
+    for label, sides in floors.items():
+        ns = [t for side in sides for t in side.ns]
+        cpu = median([side.cpu_us() for side in sides])
+        asyncio_floor = label.startswith("aio")
         table.add(
-            f"baseline {mode}",
-            f"median {us(median(side.ns))}, p99 {us(p99(side.ns))}; "
-            f"client CPU {side.cpu_us():.0f} µs/call (n={len(side.ns)})",
-            target="the floor: raw client ↔ minimal server",
-            median_us=median(side.ns) / 1000, p99_us=p99(side.ns) / 1000, calls=len(side.ns),
-            cpu_us=side.cpu_us(),
+            label,
+            f"median {us(median(ns))}, p99 {us(p99(ns))}; client CPU {cpu:.0f} µs/call "
+            f"(n={len(ns)}, {len(sides)} pairs)",
+            target="the floor: minimal asyncio client ↔ minimal server" if asyncio_floor
+            else "the floor: raw client ↔ minimal server",
+            median_us=median(ns) / 1000, p99_us=p99(ns) / 1000, calls=len(ns), cpu_us=cpu,
         )  # fmt: skip
-    for label, base, cand, limit in results:
-        add_pair(table, label, base, cand, limit)
+    for group in groups.values():
+        group.report(table, waits)
 
 
 def server_pair(
@@ -810,10 +840,13 @@ def pair(base_server: Server, cand_server: Server, persistent: bool, calls: int,
 class Rounds:
     """One comparison measured over several rounds, each with fresh server processes."""
 
-    def __init__(self, label: str, base_label: str, limit: float | None) -> None:
+    def __init__(
+        self, label: str, base_label: str, limit: float | None, cpu_of: str = "server"
+    ) -> None:
         self.label = label
         self.base_label = base_label
         self.limit = limit
+        self.cpu_of = cpu_of  # whose CPU per call the row shows: "server" or "client"
         self.pairs: list[tuple[Side, Side]] = []
 
     def add(self, base: Side, cand: Side) -> None:
@@ -824,21 +857,22 @@ class Rounds:
         ratio = median(ratios)
         cand = median([median(c.ns) for _, c in self.pairs])
         base = median([median(b.ns) for b, _ in self.pairs])
-        cand_cpu = median([c.server_cpu_us() for _, c in self.pairs])
-        base_cpu = median([b.server_cpu_us() for b, _ in self.pairs])
+        client = self.cpu_of == "client"
+        cand_cpu = median([c.cpu_us() if client else c.server_cpu_us() for _, c in self.pairs])
+        base_cpu = median([b.cpu_us() if client else b.server_cpu_us() for b, _ in self.pairs])
         calls = sum(len(c.ns) for _, c in self.pairs)
         spread = f"{min(ratios):.2f}–{max(ratios):.2f}" if len(ratios) > 1 else "one round"
         table.add(
             self.label,
-            f"median {us(cand)}; server CPU {cand_cpu:.0f} µs/call "
-            f"(n={calls}, {len(ratios)} rounds)",
-            f"{self.base_label} {us(base)}; server CPU {base_cpu:.0f} µs",
+            f"median {us(cand)}; {self.cpu_of} CPU {cand_cpu:.0f} µs/call "
+            f"(n={calls}, {len(ratios)} round{'s' if len(ratios) > 1 else ''})",
+            f"{self.base_label} {us(base)}; {self.cpu_of} CPU {base_cpu:.0f} µs",
             f"{ratio:.2f}× (rounds {spread})",
             f"≤ {self.limit:g}×" if self.limit is not None else "none set (info)",
             None if self.limit is None else ratio <= self.limit,
             ratio_median=ratio, ratios=ratios, median_us=cand / 1000,
             baseline_median_us=base / 1000, cpu_us=cand_cpu, baseline_cpu_us=base_cpu,
-            calls=calls, time_wait=time_waits,
+            calls=calls, time_wait=time_waits, cpu_of=self.cpu_of,
         )  # fmt: skip
 
 
@@ -1310,14 +1344,12 @@ class ARawPersistent:
         self.sock.close()
 
 
-def aio_pairs(table: Table, address: tuple[str, int], calls: int, budget: float) -> None:
+def aio_pairs(address: tuple[str, int], calls: int, budget: float) -> list[Result]:
     """AsyncClient and the async KRL session against the minimal asyncio client."""
     from mmkuka.aio import AsyncClient, MM_Init_Socket
 
-    async def body() -> None:
-        pooled = {False: AsyncSide(araw_per_command(address)),
-                  True: AsyncSide(araw_per_command(address))}  # fmt: skip
-        results: list[tuple[str, Side, Side, float]] = []
+    async def body() -> list[Result]:
+        results: list[Result] = []
         for persistent in (False, True):
             mode = "persistent" if persistent else "per-command"
             for layer in ("AsyncClient", "KRL"):
@@ -1354,25 +1386,11 @@ def aio_pairs(table: Table, address: tuple[str, int], calls: int, budget: float)
                     await session.close()
                     if raw is not None:
                         raw.close()
-                pooled[persistent].ns += base.ns
-                pooled[persistent].cpu_ns += base.cpu_ns
                 limit = AIO_PER_COMMAND_MAX if not persistent else PERSISTENT_MAX
                 results.append((f"aio {layer} {mode}", base, cand, limit))
-        for persistent in (False, True):
-            mode = "persistent" if persistent else "per-command"
-            side = pooled[persistent]
-            table.add(
-                f"aio baseline {mode}",
-                f"median {us(median(side.ns))}, p99 {us(p99(side.ns))}; "
-                f"client CPU {side.cpu_us():.0f} µs/call (n={len(side.ns)})",
-                target="the floor: minimal asyncio client ↔ minimal server",
-                median_us=median(side.ns) / 1000, p99_us=p99(side.ns) / 1000,
-                calls=len(side.ns), cpu_us=side.cpu_us(),
-            )  # fmt: skip
-        for label, base, cand, limit in results:
-            add_pair(table, label, base, cand, limit)
+        return results
 
-    asyncio.run(body())
+    return asyncio.run(body())
 
 
 def aio_cell(table: Table, emulator: tuple[str, int], cycles: int) -> None:
@@ -1499,7 +1517,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--iterations",
         type=int,
         metavar="N",
-        help="calls per side of each pair (default 5000, quick 1000)",
+        help="calls per side of each client pair, split over the rounds (default 5000, quick 1000)",
     )
     parser.add_argument(
         "--cycles",
@@ -1525,7 +1543,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--rounds",
         type=int,
         metavar="N",
-        help="emulator A/B rounds, each with fresh server processes (default 3, quick 1)",
+        help="A/B rounds of the client and emulator comparisons, each with fresh server "
+        "processes and TIME_WAIT settled first (default 3, quick 1)",
     )
     parser.add_argument(
         "--emulator-calls",
@@ -1596,13 +1615,13 @@ def run_all(args: argparse.Namespace, table: Table, server_cpus: set[int] | None
                 section(table, "MM_Init_Socket")(
                     lambda: init_socket(table, minimal.address, init_runs, first_init)
                 )
-                section(table, "KRL / Client vs baseline")(
-                    lambda: layer_pairs(table, minimal.address, calls, budget)
-                )
-                section(table, "asyncio: AsyncClient / KRL vs the asyncio baseline")(
-                    lambda: aio_pairs(table, minimal.address, calls, budget)
-                )
                 section(table, "RSS")(lambda: memory(table, minimal.address, small, large))
+            rounds = args.rounds or (1 if quick else 3)
+            per_round = max(1000, calls // rounds)
+            tw = (args.time_wait_cap, 0.0 if quick else 65.0)
+            section(table, "KRL / Client / asyncio vs their floors")(
+                lambda: client_rounds(table, server_cpus, per_round, rounds, budget, tw)
+            )
         if "emulator" in args.sections:
             emulator_sections(args, table, server_cpus, cell_file, cycles, budget)
 
@@ -1702,8 +1721,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(table.render())
     print(
-        "\nratio: median of the row / median of its baseline, both from the same interleaved "
-        "run (p99 ratio for information); targets from issue 7."
+        "\nratio: a row's median over its baseline's, each pair interleaved; with rounds, "
+        "the median of the per-round ratios (each round a fresh server process, TIME_WAIT "
+        "settled first); p99 ratios for information."
     )
     if args.json:
         Path(args.json).write_text(
