@@ -6,6 +6,7 @@ routine must return for it (``MSR_End_Measure(1)`` with ``Time_Out`` = 0.4 s).
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -41,6 +42,24 @@ MARGIN_S = 0.2
 OK_REPLY = b"803,8102,1,2,3,4\r\n"
 OK_OUT = (1, FailedCount([2, 3, 4]), 8102)
 FAIL_OUT = (0, FailedCount([0, 0, 0]), -99)
+
+# A server that greets before any request (a banner, or a stale reply), and an observer
+# that holds the robot between connect and send long enough for it to land (the
+# observer sees the connection open before anything is sent).
+BANNER = b"803,8102,0,5,5,5\r\n"
+BANNER_SCRIPT: list[Action] = [Send(BANNER), ReadLine(timeout=1.0), Silence()]
+
+
+def hold_at_open(event: str, conn: int, peer: str, data: bytes) -> None:
+    if event == "open":
+        time.sleep(0.2)
+
+
+def assert_banner_refused(error: BaseException | None) -> None:
+    """``error`` is the refusal of a banner: named, and the request not sent."""
+    assert isinstance(error, RemoteProtocolError)
+    assert "before any request was sent" in str(error) and "was not sent" in str(error)
+    assert error.raw == BANNER
 
 
 @dataclass(frozen=True)

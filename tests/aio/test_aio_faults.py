@@ -17,6 +17,7 @@ from aioutil import async_session, run
 from fault_matrix import (
     AFTER_SEND,
     AFTER_SEND_TIME_OUT_S,
+    BANNER_SCRIPT,
     END_REQUEST,
     FAIL_OUT,
     FAST_FAULTS,
@@ -26,6 +27,8 @@ from fault_matrix import (
     OK_REPLY,
     TIME_OUT_S,
     Fault,
+    assert_banner_refused,
+    hold_at_open,
     target,
 )
 from hypothesis import given, settings
@@ -45,7 +48,7 @@ from scripted_server import (
     reply,
 )
 
-from mmkuka import CommunicationError, FailedCount, RemoteProtocolError, ReplyTimeout
+from mmkuka import CommunicationError, FailedCount, ReplyTimeout
 from mmkuka._transport import Transport
 from mmkuka.aio import AsyncClient, AsyncKrlSession
 from mmkuka.protocol import Reply, default_codec
@@ -307,18 +310,13 @@ def test_a_banner_before_the_request_is_refused_and_nothing_is_sent(
     make_server: MakeServer,
 ) -> None:
     """The async counterpart of tests/client/test_untrusted_replies.py's banner case."""
-    server = make_server([Send(b"803,8102,0,5,5,5\r\n"), ReadLine(timeout=1.0), Silence()])
-
-    def slow_open(event: str, conn: int, peer: str, data: bytes) -> None:
-        # Hold the robot between connect and send long enough for the banner to land.
-        if event == "open":
-            time.sleep(0.2)
+    server = make_server(BANNER_SCRIPT)
 
     async def body() -> tuple[object, BaseException | None]:
         from mmkuka.aio import MM_Init_Socket
 
         session = await MM_Init_Socket(
-            "XML_Kuka_MSR", 20, 30, 1.0, host=HOST, port=server.port, observer=slow_open
+            "XML_Kuka_MSR", 20, 30, 1.0, host=HOST, port=server.port, observer=hold_at_open
         )
         try:
             return tuple(await session.MSR_End_Measure(1)), session.last_error
@@ -327,8 +325,6 @@ def test_a_banner_before_the_request_is_refused_and_nothing_is_sent(
 
     out, error = run(body())
     assert out == FAIL_OUT
-    assert isinstance(error, RemoteProtocolError)
-    assert "before any request was sent" in str(error) and "was not sent" in str(error)
-    assert error.raw == b"803,8102,0,5,5,5\r\n"
+    assert_banner_refused(error)
     time.sleep(0.1)
     assert server.lines == []  # the measurement command never went out

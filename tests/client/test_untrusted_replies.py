@@ -15,7 +15,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from scripted_server import HOST, ReadLine, ScriptedServer, Send, Silence, reply
+from fault_matrix import BANNER_SCRIPT, assert_banner_refused, hold_at_open
+from scripted_server import HOST, ScriptedServer, reply
 
 from mmkuka import FailedCount, KrlSession, MM_Init_Socket, MsrError, RemoteProtocolError
 
@@ -27,21 +28,11 @@ FAILED = (0, FailedCount([0, 0, 0]), -99)
 def test_a_banner_before_the_request_is_refused_and_nothing_is_sent(
     make_server: MakeServer,
 ) -> None:
-    server = make_server([Send(b"803,8102,0,5,5,5\r\n"), ReadLine(timeout=1.0), Silence()])
-
-    def slow_open(event: str, conn: int, peer: str, data: bytes) -> None:
-        # Hold the robot between connect and send long enough for the banner to land
-        # (the observer sees the connection open before anything is sent).
-        if event == "open":
-            time.sleep(0.2)
-
+    server = make_server(BANNER_SCRIPT)
     session = MM_Init_Socket("XML_Kuka_MSR", 20, 30, 1.0, host=HOST, port=server.port,
-                             observer=slow_open, install=False)  # fmt: skip
+                             observer=hold_at_open, install=False)  # fmt: skip
     assert tuple(session.MSR_End_Measure(1)) == FAILED
-    error = session.last_error
-    assert isinstance(error, RemoteProtocolError)
-    assert "before any request was sent" in str(error) and "was not sent" in str(error)
-    assert error.raw == b"803,8102,0,5,5,5\r\n"
+    assert_banner_refused(session.last_error)
     time.sleep(0.1)
     session.close()
     assert server.lines == []  # the measurement command never went out
