@@ -9,7 +9,7 @@ a record end, as the robot's BUFFSIZE does.
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 from mmkuka._errors import RemoteProtocolError
 
@@ -106,18 +106,26 @@ def check_eos(eos: tuple[bytes, ...]) -> tuple[bytes, ...]:
     return eos
 
 
-_PREPARED: dict[tuple[bytes, ...], tuple[tuple[bytes, ...], int]] = {}
+_Search = Callable[[bytearray, int], "re.Match[bytes] | None"]
+_PREPARED: dict[tuple[bytes, ...], tuple[_Search, int]] = {}
 
 
-def _prepared_eos(eos: Sequence[bytes]) -> tuple[tuple[bytes, ...], int]:
-    """The end strings longest first (at one position the longest wins) and the longest."""
+def _prepared_eos(eos: Sequence[bytes]) -> tuple[_Search, int]:
+    """A search for the earliest end string (at one position the longest wins) and the
+    longest end string's length.
+
+    One compiled alternation, longest first: a regular expression takes the leftmost
+    match and, there, the first alternative that matches — one C call per search
+    instead of one ``find`` per alternative.
+    """
     key = eos if type(eos) is tuple else tuple(eos)
     prepared = _PREPARED.get(key)
     if prepared is None:
         if not key or any(not e for e in key):
             raise ValueError("eos needs at least one non-empty end string")
-        ordered = tuple(sorted(set(key), key=len, reverse=True))
-        prepared = (ordered, max(len(e) for e in ordered))
+        ordered = sorted(set(key), key=len, reverse=True)
+        pattern = re.compile(b"|".join(re.escape(e) for e in ordered))
+        prepared = (pattern.search, len(ordered[0]))
         if len(_PREPARED) < 64:  # a handful of distinct EOS sets in any real program
             _PREPARED[key] = prepared
     return prepared
@@ -137,13 +145,13 @@ class LineBuffer:
             :class:`~mmkuka.RemoteProtocolError`.
     """
 
-    __slots__ = ("_buf", "_eof", "_eos", "_lead", "_limit", "_max_eos", "_scan")
+    __slots__ = ("_buf", "_eof", "_lead", "_limit", "_max_eos", "_scan", "_search")
 
     def __init__(self, eos: Sequence[bytes] = DEFAULT_EOS, limit: int = 65534) -> None:
         # One buffer per connection: the end strings are prepared once per distinct set
         # (looked up here first: a buffer is made for every per-command connection).
         prepared = _PREPARED.get(eos) if type(eos) is tuple else None
-        self._eos, self._max_eos = prepared or _prepared_eos(eos)
+        self._search, self._max_eos = prepared or _prepared_eos(eos)
         if limit < 1:
             raise ValueError(f"limit={limit!r} must be >= 1")
         self._limit = limit
@@ -222,7 +230,7 @@ class LineBuffer:
         if not buf:  # the usual case before a reply arrives: nothing to scan
             return None
         while True:
-            found = self._find_from(self._scan)
+            found = self._search(buf, self._scan)
             if found is None:
                 self._scan = max(0, len(buf) - self._max_eos + 1)
                 if len(buf) > self._limit:
@@ -232,18 +240,23 @@ class LineBuffer:
                         f"(BUFFSIZE limit {self._limit})"
                     )
                 return None
-            pos, size = found
+            pos, end = found.span()
             if pos > self._limit:
                 self._overflow(f"record of {pos} bytes exceeds the BUFFSIZE limit {self._limit}")
-            end = pos + size
-            record = bytes(buf[:pos]).strip(_PADDING)
-            raw = self._lead + bytes(buf[:end]) if self._lead else bytes(buf[:end])
-            del buf[:end]
+            if end == len(buf):  # the record is all that is held (the usual case): one copy
+                raw = bytes(buf)
+                buf.clear()
+            else:
+                raw = bytes(buf[:end])
+                del buf[:end]
+            record = raw[:pos].strip(_PADDING)
             self._scan = 0
             if record:
-                self._lead = b""
+                if self._lead:
+                    raw = self._lead + raw
+                    self._lead = b""
                 return raw, record
-            self._lead = raw[-self._limit :]
+            self._lead = (self._lead + raw)[-self._limit :]
 
     def has_record(self) -> bool:
         """True if a complete, non-empty record is held (KUKA's receive flag)."""
@@ -279,12 +292,8 @@ class LineBuffer:
             yield record
 
     def _find_from(self, start: int) -> tuple[int, int] | None:
-        best: tuple[int, int] | None = None
-        for end in self._eos:
-            pos = self._buf.find(end, start)
-            if pos != -1 and (best is None or pos < best[0]):
-                best = (pos, len(end))
-        return best
+        found = self._search(self._buf, start)
+        return None if found is None else (found.start(), found.end() - found.start())
 
     def _find(self) -> tuple[int, int] | None:
         buf = self._buf
