@@ -614,6 +614,31 @@ def layer_pairs(address: tuple[str, int], calls: int, budget: float) -> list[Res
     return results
 
 
+def client_round(address: tuple[str, int], calls: int, budget: float) -> list[Result]:
+    """One round of the client comparisons, sync and asyncio, in this process."""
+    return layer_pairs(address, calls, budget) + aio_pairs(address, calls, budget)
+
+
+def client_round_in_process(address: tuple[str, int], calls: int, budget: float) -> list[Result]:
+    """:func:`client_round` in a fresh Python process (its own imports, heap and
+    caches, so that one process's memory layout does not weigh on every round); it
+    inherits this process's CPU placement."""
+    command = [sys.executable, str(Path(__file__).resolve()), "--client-round",
+               f"{address[0]}:{address[1]}", "--iterations", str(calls),
+               "--pair-budget", str(budget)]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=16 * budget + 120)
+    sys.stderr.write(done.stderr)  # its progress lines
+    if done.returncode != 0:
+        raise BenchError(f"a client round failed (exit {done.returncode})")
+    results: list[Result] = []
+    for row in json.loads(done.stdout):
+        base, cand = Side(lambda: None), Side(lambda: None)
+        for side, measured in ((base, row["base"]), (cand, row["cand"])):
+            side.ns, side.cpu_ns = measured["ns"], measured["cpu_ns"]
+        results.append((row["label"], base, cand, row["limit"]))
+    return results
+
+
 def client_rounds(
     table: Table,
     cpus: set[int] | None,
@@ -623,8 +648,8 @@ def client_rounds(
     tw: tuple[int, float],
 ) -> None:
     """The client layers (sync and asyncio) against their floors: A/B pairs in rounds,
-    each with a fresh minimal server process and TIME_WAIT settled first; the median
-    of the per-round ratios reported."""
+    each in a fresh client process against a fresh minimal server process, TIME_WAIT
+    settled first; the median of the per-round ratios reported."""
     groups: dict[str, Rounds] = {}
     floors: dict[str, list[Side]] = {}
     waits: list[int | None] = []
@@ -632,8 +657,7 @@ def client_rounds(
         waits.append(settle_time_wait(*tw))
         log(f"   round {number + 1}/{rounds} (TIME_WAIT {waits[-1]})")
         with Server("minimal", cpus=cpus) as minimal:
-            results = layer_pairs(minimal.address, calls, budget)
-            results += aio_pairs(minimal.address, calls, budget)
+            results = client_round_in_process(minimal.address, calls, budget)
         for label, base, cand, limit in results:
             floor = "aio baseline" if label.startswith("aio") else "baseline"
             mode = "persistent" if label.endswith("persistent") else "per-command"
@@ -1581,6 +1605,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     parser.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
+    # One round of the client comparisons in a fresh process (what client_rounds starts).
+    parser.add_argument("--client-round", metavar="HOST:PORT", help=argparse.SUPPRESS)
+    parser.add_argument("--pair-budget", type=float, default=120.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)  # fmt: skip
     if args.iterations is not None and not 1 <= args.iterations <= 10_000_000:
         parser.error("--iterations must be 1..10000000")
@@ -1693,6 +1720,16 @@ def emulator_sections(
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.client_round:  # a child of client_rounds: measure, print JSON, exit
+        host, port = args.client_round.rsplit(":", 1)
+        results = client_round((host, int(port)), args.iterations or 1000, args.pair_budget)
+        print(json.dumps([
+            {"label": label, "limit": limit,
+             "base": {"ns": base.ns, "cpu_ns": base.cpu_ns},
+             "cand": {"ns": cand.ns, "cpu_ns": cand.cpu_ns}}
+            for label, base, cand, limit in results
+        ]))  # fmt: skip
+        return 0
     began = time.monotonic()
     info = machine()
     server_cpus, info["placement"] = place(args.placement)
