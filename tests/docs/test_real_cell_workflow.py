@@ -152,7 +152,10 @@ def stop_emulator(proc: subprocess.Popen[str], port: str, expected: list[str]) -
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0 and "Traceback" not in err, err
-    got = [*head, *out.splitlines()]
+    # The page shows the standard loop; with mmkuka[fast] installed the emulator says
+    # uvloop (its only difference here).
+    got = [line.replace("event loop: uvloop;", "event loop: asyncio;")
+           for line in (*head, *out.splitlines())]  # fmt: skip
     page = [line.replace(f"127.0.0.1:{DOC_PORT}", f"127.0.0.1:{port}") for line in shown]
     assert_lines(got, [line for line in page if line != "^C"], "mmkuka emulator")
 
