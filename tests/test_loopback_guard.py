@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
 import socket
 import subprocess
@@ -34,8 +35,14 @@ def test_subprocesses_get_the_same_guard() -> None:
     assert "test subprocess: 192.0.2.1 is beyond loopback" in done.stderr
 
 
-def test_a_krl_session_without_host_override_fails_loudly() -> None:
-    # Forgetting host= must not turn into traffic (nor into a quiet -99).
+def test_a_krl_session_without_host_override_fails_loudly(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Forgetting host= must not turn into traffic (nor into a quiet -99). The transport
+    # connects with connect_ex (the asyncio path with connect): both real calls are
+    # stubbed, so even a broken guard sends nothing.
+    for name in ("_real_connect", "_real_connect_ex"):
+        monkeypatch.setattr(conftest, name, lambda *a: pytest.fail("guard let it pass"))
     previous = krl._default_session
     try:
         session = mmkuka.MM_Init_Socket("XML_Kuka_MSR", 20, 30, 1)
@@ -48,3 +55,22 @@ def test_a_krl_session_without_host_override_fails_loudly() -> None:
 def test_guard_lets_loopback_through() -> None:
     with socket.create_server(("127.0.0.1", 0)) as server, socket.socket() as sock:
         assert sock.connect_ex(server.getsockname()) == 0
+
+
+def test_an_async_session_without_host_override_fails_loudly(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    for name in ("_real_connect", "_real_connect_ex"):
+        monkeypatch.setattr(conftest, name, lambda *a: pytest.fail("guard let it pass"))
+
+    async def body() -> None:
+        import mmkuka.aio
+
+        session = await mmkuka.aio.MM_Init_Socket("XML_Kuka_MSR", 20, 30, 1, install=False)
+        try:
+            with pytest.raises(NonLoopbackConnect):
+                await session.MSR_Measure_Feature(1, 1)
+        finally:
+            await session.close()
+
+    asyncio.run(body())
