@@ -322,21 +322,6 @@ class AsyncTransport:
             return sock
         raise last
 
-    async def _connect(self, deadline: float, routine: _Routine) -> socket.socket:
-        """Connect (retrying refusals) before ``min(now + connect_timeout, deadline)``.
-
-        Raises:
-            ConnectTimeout: no connection before the deadline.
-            ConnectError: the last attempt failed (refused, unreachable, ...).
-        """
-        timeout = self.endpoint.connect_timeout
-        limit = deadline if timeout <= 0 else min(deadline, time.monotonic() + timeout)
-        routine.connecting(limit)
-        try:
-            return await self._connect_once(limit, routine)
-        except OSError as first:
-            return await self._retry(first, limit, routine)
-
     async def _retry(self, first: OSError, limit: float, routine: _Routine) -> socket.socket:
         endpoint = self.endpoint
         if _retryable(first):
@@ -360,11 +345,27 @@ class AsyncTransport:
         """Take the lock, then a link (the persistent one if healthy, else a new one).
 
         The lock is released again if no link could be had.
+
+        Raises:
+            ConnectTimeout: no connection before the deadline.
+            ConnectError: the last attempt failed (refused, unreachable, ...).
         """
         await self._lock.acquire()
         try:
             link, self._link = self._link, None
-            return kept(link) or AsyncLink(self.endpoint, await self._connect(deadline, routine))
+            if link is not None and kept(link) is not None:
+                return link
+            # Connect (retrying refusals) before min(now + connect_timeout, deadline).
+            # Inline, not a coroutine of its own: every await level here is resumed at
+            # each suspension of the routine.
+            timeout = self.endpoint.connect_timeout
+            limit = deadline if timeout <= 0 else min(deadline, time.monotonic() + timeout)
+            routine.connecting(limit)
+            try:
+                sock = await self._connect_once(limit, routine)
+            except OSError as first:
+                sock = await self._retry(first, limit, routine)
+            return AsyncLink(self.endpoint, sock)
         except BaseException:
             self._lock.release()
             raise
@@ -395,25 +396,8 @@ class AsyncTransport:
         """
         endpoint = self.endpoint
         routine = _Routine(asyncio.get_running_loop(), deadline, endpoint.connect_timeout)
-        lock = self._lock
         try:
-            # _open() and _connect() spelled out: every await level here is resumed at
-            # each suspension of the call, and this is every routine's path.
-            await lock.acquire()
-            try:
-                link, self._link = self._link, None
-                if link is None or kept(link) is None:
-                    timeout = endpoint.connect_timeout
-                    limit = deadline if timeout <= 0 else min(deadline, time.monotonic() + timeout)
-                    routine.connecting(limit)
-                    try:
-                        sock = await self._connect_once(limit, routine)
-                    except OSError as first:
-                        sock = await self._retry(first, limit, routine)
-                    link = AsyncLink(endpoint, sock)
-            except BaseException:
-                lock.release()
-                raise
+            link = await self._open(deadline, routine)
             try:
                 reply = await link.run(request, routine)
             except BaseException as exc:

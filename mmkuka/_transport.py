@@ -701,26 +701,18 @@ class Transport:
             CommunicationError: send or receive failed.
             RemoteProtocolError: the reply breaks the protocol.
         """
-        # link() spelled out, its helpers inlined: this is every routine's path, and
-        # each frame saved here is saved on every call.
+        # link() spelled out: this is every routine's path, and a generator-based
+        # context manager costs more than the rest of the bookkeeping together.
         lock = self._lock
         if not lock.acquire(blocking=False):
             self._acquire(deadline)
         try:
-            link, self._link = self._link, None
-            if link is None or not link.reusable():
-                if link is not None:  # kept(), inline
-                    log.info("persistent connection to %s is stale; reconnecting", link.peer)
-                    link.close()
-                link = Link(self, self._connect(deadline))
+            link = self._take_link(deadline)
             reply = None
             try:
-                reply = link._exchange(link.conn.send(request), request, deadline)
+                reply = link.exchange(request, deadline)
             finally:
-                if reply is not None and self.persistent:
-                    self._link = link
-                else:
-                    link.close()
+                self._put_back(link, reply is not None)
             return reply
         finally:
             lock.release()
