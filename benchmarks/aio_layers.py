@@ -2,9 +2,10 @@
 
     PYTHONPATH=. python benchmarks/aio_layers.py            # 5 rounds of 5,000 calls
 
-Each row adds a layer to the one above; the event loop's ``sock_connect`` /
-``sock_sendall`` / ``sock_recv`` return at once (a reply ``802,8101``), so what is left
-is the Python of each layer, hot, plus a real ``socket()``/``close()``. The last two
+Each row adds a layer to the one above; the floor's ``sock_connect`` / ``sock_sendall`` /
+``sock_recv`` return at once (a reply ``802,8101``), as do the transports' own socket
+calls, so what is left is the Python of each layer, hot, plus a real
+``socket()``/``close()``. The last two
 rows are the sync ``Client`` and ``KrlSession`` with the socket module stubbed the same
 way, for comparison. Nothing connects anywhere. Best of 5 rounds, µs per call.
 """
@@ -24,6 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import mmkuka  # noqa: E402
+import mmkuka._aio_transport as aio_transport  # noqa: E402
 import mmkuka._transport as sync_transport  # noqa: E402
 from mmkuka._aio_transport import AsyncTransport  # noqa: E402
 from mmkuka._transport import Transport  # noqa: E402
@@ -48,11 +50,11 @@ class StubbedLoop(asyncio.SelectorEventLoop):
         return REPLY
 
 
-class StubbedSocket:
-    """A non-blocking socket whose calls return at once (for the sync rows)."""
+class StubbedSocket(socket.socket):
+    """A socket whose calls return at once (a real descriptor, made and closed)."""
 
     def __init__(self, *args: object) -> None:
-        pass
+        super().__init__(socket.AF_INET, socket.SOCK_STREAM)
 
     def settimeout(self, seconds: object) -> None:
         pass
@@ -72,11 +74,8 @@ class StubbedSocket:
     def send(self, data: bytes) -> int:
         return len(data)
 
-    def recv(self, n: int, *flags: int) -> bytes:
+    def recv(self, n: int, *flags: int) -> bytes:  # type: ignore[override]
         return REPLY
-
-    def close(self) -> None:
-        pass
 
 
 class StubbedSocketModule:
@@ -159,13 +158,16 @@ async def async_rows() -> list[tuple[str, float]]:
 
 
 def main() -> int:
+    # The transports' sockets: stubbed for both paths (on the standard loop, the asyncio
+    # transport makes its own socket calls; only the floor uses the loop's sock_*).
+    for module in (sync_transport, aio_transport):
+        module.socket = StubbedSocketModule()  # type: ignore[assignment]
+        module.select = StubbedSelectModule()  # type: ignore[assignment]
     loop = StubbedLoop()
     try:
         rows = loop.run_until_complete(async_rows())
     finally:
         loop.close()
-    sync_transport.socket = StubbedSocketModule()  # type: ignore[assignment]
-    sync_transport.select = StubbedSelectModule()  # type: ignore[assignment]
     client = mmkuka.Client(host="127.0.0.1", port=PORT, timeout=5)
     session = mmkuka.MM_Init_Socket(
         "XML_Kuka_MSR", 20, 30, 5, host="127.0.0.1", port=PORT, install=False

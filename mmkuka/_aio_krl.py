@@ -31,7 +31,7 @@ from mmkuka._krl import (
 from mmkuka._trace import TraceWriter
 from mmkuka._transport import WireObserver
 from mmkuka.protocol._fields import FieldValue
-from mmkuka.protocol.profile import COMMANDS, WireProfile
+from mmkuka.protocol.profile import WireProfile
 
 __all__ = [
     "MSR_SW_PROJ",
@@ -121,13 +121,16 @@ class AsyncKrlSession(SessionCore):
 
     async def _run(self, routine: str, *values: object) -> tuple[int, Mapping[str, FieldValue]]:
         """Run one command; failures become status codes (see ``KrlSession._run``)."""
-        deadline = time.monotonic() + self.time_out  # fixed when awaited
-        args = COMMANDS[routine].bind(values)
+        start = time.monotonic()
+        deadline = start + self.time_out  # fixed when awaited
+        client = self.client
+        client._last = None  # (as AsyncClient's own calls: none stale after a refusal)
+        request = client.codec.request_for(routine, values)  # refuses bad arguments, unsent
         try:
-            reply = await self.client.request(routine, args, deadline=deadline)
+            reply = await client._exchange(request, start, deadline)
         except CommunicationError as exc:
             return self._failed(routine, exc)
-        return self._outcome(routine, args, reply)
+        return self._outcome(routine, request.args, reply)
 
     async def MSR_SW_PROJ(self, Robot_Id: int, Job: int) -> int:
         """800: see :meth:`mmkuka.KrlSession.MSR_SW_PROJ`."""

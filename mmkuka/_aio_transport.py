@@ -27,23 +27,27 @@ The guarantees are the sync transport's:
 from __future__ import annotations
 
 import asyncio
+import asyncio.selector_events
 import contextlib
 import enum
 import errno
 import logging
 import os
+import select
 import socket
 import sys
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import NoReturn
+from typing import Any, NoReturn, Protocol, cast
 
 import tenacity
 
 from mmkuka._errors import CommunicationError, ReplyTimeout
 from mmkuka._transport import (
+    _IN_PROGRESS,
     _NONBLOCK,
     _NONBLOCKING_STREAM,
+    _READ_SIZE,
     Link,
     Transport,
     _DeadlinePassed,
@@ -62,6 +66,41 @@ def _said_by_the_os(exc: OSError) -> OSError:
     if exc.errno is None or isinstance(exc, (_DeadlinePassed, socket.gaierror)):
         return exc  # a resolver error's number is not an errno
     return OSError(exc.errno, os.strerror(exc.errno))
+
+
+class _SelectorWaits(Protocol):
+    """What a routine uses of the standard library's selector loop (private, stable
+    since Python 3.6: what its own ``sock_recv`` calls)."""
+
+    def _add_reader(self, fd: int, callback: Callable[..., object], *args: Any) -> object: ...
+    def _remove_reader(self, fd: int) -> bool: ...
+
+
+def _selector_loop(loop: asyncio.AbstractEventLoop) -> _SelectorWaits | None:
+    """``loop`` if it is the standard library's selector loop, else None.
+
+    On it, a routine waits for a reply with the loop's own ``_add_reader`` (what
+    ``sock_recv`` uses inside, without its per-call checks; the socket is this link's
+    alone). Other loops (uvloop) do ``sock_recv`` in C.
+    """
+    if isinstance(loop, asyncio.selector_events.BaseSelectorEventLoop):
+        return cast(_SelectorWaits, loop)
+    return None
+
+
+def _connect_ended(sock: socket.socket) -> int:
+    """The poll events of a connect in progress (0 while it goes on), looked at without
+    waiting: on loopback it has mostly ended, and waiting costs two turns of the loop."""
+    look = select.poll()
+    look.register(sock, select.POLLOUT)
+    ready = look.poll(0)
+    return ready[0][1] if ready else 0
+
+
+def _wake(future: asyncio.Future[None]) -> None:
+    """The writer callback of a connect in progress: the socket is writable."""
+    if not future.done():
+        future.set_result(None)
 
 
 class _Phase(enum.Enum):
@@ -89,7 +128,7 @@ class _Routine:
     """
 
     __slots__ = (
-        "_cancelling", "_handle", "_offset", "_task", "attempting", "connect_limit",
+        "_armed", "_cancelling", "_handle", "_offset", "_task", "attempting", "connect_limit",
         "deadline", "fired", "late", "loop", "phase", "refusal", "start",
     )  # fmt: skip
 
@@ -118,11 +157,15 @@ class _Routine:
         self.late: CommunicationError | None = None  # built before the link closed
         self.fired = False
         first = min(deadline, now + connect_timeout) if connect_timeout > 0 else deadline
-        self._handle: asyncio.TimerHandle | None = loop.call_at(first + self._offset, self._fire)
+        # When the timer fires (monotonic): kept here, as uvloop hands back a plain
+        # Handle without when() for a time already past.
+        self._armed = first
+        self._handle: asyncio.Handle | None = loop.call_at(first + self._offset, self._fire)
 
     def _fire(self) -> None:
         limit = self.connect_limit if self.phase is _Phase.CONNECT else self.deadline
         if time.monotonic() < limit:  # this phase's own limit is later: wait for it
+            self._armed = limit
             self._handle = self.loop.call_at(limit + self._offset, self._fire)
             return
         self._handle = None
@@ -135,8 +178,9 @@ class _Routine:
         self.start = time.monotonic()
         self.connect_limit = limit
         handle = self._handle
-        if handle is not None and limit + self._offset < handle.when():
+        if handle is not None and limit < self._armed:
             handle.cancel()
+            self._armed = limit
             self._handle = self.loop.call_at(limit + self._offset, self._fire)
 
     def done(self) -> None:
@@ -216,7 +260,14 @@ class AsyncLink(Link):
         loop = routine.loop
         routine.phase = _Phase.SEND
         try:
-            await loop.sock_sendall(sock, data)
+            try:
+                # A request of a few dozen bytes into an idle connection goes out at
+                # once; sock_sendall() only for a rest.
+                sent = sock.send(data)
+            except BlockingIOError:
+                sent = 0
+            if sent != len(data):
+                await loop.sock_sendall(sock, data[sent:])
         except OSError as exc:
             conn.send_failed()
             if watched:
@@ -230,9 +281,24 @@ class AsyncLink(Link):
         if watched:
             self.outgoing(data, request)  # after the send, while the server works
         routine.phase = _Phase.RECEIVE
-        while True:  # nothing is held after a send: receive first, then look
+        selector = _selector_loop(loop)
+        while True:  # read first: the reply is often there by now (two turns saved)
             try:
-                chunk = await loop.sock_recv(sock, 65536)
+                if selector is None:
+                    chunk = await loop.sock_recv(sock, _READ_SIZE)
+                else:
+                    try:
+                        chunk = sock.recv(_READ_SIZE)
+                    except BlockingIOError:
+                        # sock_recv()'s wait, without its per-call checks.
+                        readable = loop.create_future()
+                        fd = sock.fileno()
+                        selector._add_reader(fd, _wake, readable)
+                        try:
+                            await readable
+                        finally:
+                            selector._remove_reader(fd)
+                        continue
             except OSError as exc:
                 raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
             reply = self.received(chunk, watched)
@@ -280,7 +346,27 @@ class AsyncTransport:
                 try:
                     if not _NONBLOCK:
                         sock.setblocking(False)
-                    await loop.sock_connect(sock, literal[1])
+                    # loop.sock_connect() without its resolver pass and checks (a
+                    # third of a routine's event-loop work; the address is a literal,
+                    # resolved once), and a look before waiting.
+                    error = sock.connect_ex(literal[1])
+                    if error in _IN_PROGRESS:
+                        ended = _connect_ended(sock)
+                        if not ended:
+                            writable = loop.create_future()
+                            fd = sock.fileno()
+                            loop.add_writer(fd, _wake, writable)
+                            try:
+                                await writable
+                            finally:
+                                loop.remove_writer(fd)
+                        # A clean POLLOUT is a made connection (as in the sync
+                        # transport); otherwise SO_ERROR has the errno.
+                        error = 0
+                        if ended != select.POLLOUT:
+                            error = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+                    if error:
+                        raise OSError(error, os.strerror(error))
                 except BaseException:
                     sock.close()
                     raise

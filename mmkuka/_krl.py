@@ -321,11 +321,15 @@ class KrlSession(SessionCore):
         """
         deadline = time.monotonic() + self.time_out
         client = self.client
+        client._last = None  # (as Client's own calls: none stale after a refusal)
         request = client.codec.request_for(routine, values)  # refuses bad arguments, unsent
         try:
             reply = client._exchange(request, deadline)
         except CommunicationError as exc:
             return self._failed(routine, exc)
+        if reply.ok:  # _outcome()'s usual case, two calls shorter
+            self._outcome_of_thread.error = None
+            return reply.status, reply.outputs
         return self._outcome(routine, request.args, reply)
 
     def MSR_SW_PROJ(self, Robot_Id: int, Job: int) -> int:

@@ -21,6 +21,7 @@ Guarantees, by construction:
 
 from __future__ import annotations
 
+import _socket
 import errno
 import itertools
 import logging
@@ -172,23 +173,12 @@ def _literal_address(host: str, port: int) -> tuple[socket.AddressFamily, Any] |
 # Linux makes a socket non-blocking as it creates it: one system call fewer per connection.
 _NONBLOCK: int = getattr(socket, "SOCK_NONBLOCK", 0)
 _NONBLOCKING_STREAM = socket.SOCK_STREAM | _NONBLOCK
-
-
-def _connect_within(sock: socket.socket, address: Any, timeout: float) -> None:
-    """Connect the non-blocking ``sock`` to ``address`` within ``timeout`` seconds.
-
-    What ``sock.connect`` does with a timeout set, without the timeout's own system
-    calls. Raises the OS's error (``ConnectionRefusedError`` ...) or ``TimeoutError``.
-    """
-    error = sock.connect_ex(address)
-    if error in (errno.EINPROGRESS, errno.EAGAIN, errno.EWOULDBLOCK):
-        waiter = select.poll()
-        waiter.register(sock, select.POLLOUT)
-        if not waiter.poll(timeout * 1000.0):
-            raise TimeoutError("timed out")
-        error = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
-    if error:
-        raise OSError(error, os.strerror(error))  # e.g. ConnectionRefusedError
+_socket_close = _socket.socket.close
+_monotonic = time.monotonic
+_POLLIN, _POLLOUT = select.POLLIN, select.POLLOUT
+_IPPROTO_TCP, _TCP_NODELAY = socket.IPPROTO_TCP, socket.TCP_NODELAY
+_IN_PROGRESS = frozenset({errno.EINPROGRESS, errno.EAGAIN, errno.EWOULDBLOCK})
+_POLL_TROUBLE = select.POLLERR | select.POLLHUP | select.POLLNVAL
 
 
 class Link:
@@ -213,28 +203,25 @@ class Link:
         )
         self.id = next(_connection_ids)
         self.peer = transport.peer
-        if sock.gettimeout() != 0:
-            sock.settimeout(0)  # non-blocking: every wait is a poll() bounded by the deadline
+        # The socket is non-blocking (every wait is a poll() bounded by the deadline).
         # One poll object per connection: it works for any descriptor number (select()
         # does not past 1023) and looks without an exception to build when nothing is
         # there (half the cost of a read() failing with EAGAIN).
-        self._poll = select.poll()
-        self._poll.register(sock, select.POLLIN)
+        self._poll = poll = select.poll()
+        poll.register(sock, _POLLIN)
         if transport._alive_flag is not None:
             transport._flags_on.add(transport._alive_flag)  # type: ignore[union-attr]
         if transport._listening:
             transport._notify("open", self, None, b"")
-        self._take_unasked(sock)
+        # Bytes the server sent before any request (a banner, a stale reply) would be
+        # read as the reply: one look without waiting, at once (a reused persistent
+        # link is looked at by reusable()).
+        if poll.poll(0):
+            self._take_unasked(sock)
 
     def _take_unasked(self, sock: socket.socket) -> None:
-        """Take what the server sent on the fresh connection before any request.
-
-        Such bytes (a banner, a stale reply) would be read as the reply; the connection
-        then refuses to send (a RemoteProtocolError naming them). One look without
-        waiting, at once; a reused persistent link is looked at by :meth:`reusable`.
-        """
-        if not self._poll.poll(0):
-            return  # nothing there: the usual case
+        """Take bytes that came before any request; the connection then refuses to
+        send (a RemoteProtocolError naming them)."""
         try:
             early = sock.recv(_READ_SIZE)
         except OSError:  # a reset: the send reports it
@@ -286,7 +273,7 @@ class Link:
         # Asked once per exchange: with no trace and no wire log (the usual case), the
         # received bytes go straight to the connection.
         watched = self._transport._listening or wire_log.isEnabledFor(logging.DEBUG)
-        if deadline <= time.monotonic():
+        if deadline <= _monotonic():
             conn.send_failed()
             raise ReplyTimeout(f"deadline passed before sending to {self.peer}")
         try:
@@ -303,7 +290,7 @@ class Link:
             self.outgoing(data, request)
         poll = self._poll.poll
         while True:  # nothing is held after a send: wait, receive, then look
-            remaining = deadline - time.monotonic()
+            remaining = deadline - _monotonic()
             if remaining <= 0:
                 raise self.reply_late()
             try:
@@ -377,9 +364,9 @@ class Link:
         try:
             if watched:
                 self.incoming(chunk)
+                event = conn.next_event()
             else:
-                conn.receive_data(chunk)
-            event = conn.next_event()
+                event = conn.receive(chunk)
         except RemoteProtocolError as exc:
             if transport._listening:
                 transport._notify("error", self, exc, exc.raw)
@@ -437,7 +424,9 @@ class Link:
                 )
                 transport._notify("error", self, cut, held)
         try:
-            sock.close()
+            # The C close: socket.socket.close() only adds makefile() reference
+            # counting (two Python calls), and a link never makes a file.
+            _socket_close(sock)
         finally:
             if transport._flags_down:
                 transport._flags_on.difference_update(transport._flags_down)  # type: ignore[union-attr]
@@ -555,18 +544,34 @@ class Transport:
     # -- connecting -----------------------------------------------------------------
 
     def _connect_once(self, connect_deadline: float) -> socket.socket:
-        remaining = connect_deadline - time.monotonic()
+        remaining = connect_deadline - _monotonic()
         if remaining <= 0:
             raise _DeadlinePassed("connect deadline passed")
         literal = self._literal
         if literal is not None:
             # An IP address: what getaddrinfo would answer is known, so connect directly
             # (the KUKA way connects once per command; this is its hot path).
-            sock = socket.socket(literal[0], _NONBLOCKING_STREAM)
+            family, address = literal
+            sock = socket.socket(family, _NONBLOCKING_STREAM)
             try:
                 if not _NONBLOCK:
                     sock.setblocking(False)
-                _connect_within(sock, literal[1], remaining)
+                # What sock.connect does with a timeout set, without the timeout's own
+                # system calls: raises the OS's error (ConnectionRefusedError ...).
+                error = sock.connect_ex(address)
+                if error in _IN_PROGRESS:
+                    waiter = select.poll()
+                    waiter.register(sock, _POLLOUT)
+                    ready = waiter.poll(remaining * 1000.0)
+                    if not ready:
+                        raise TimeoutError("timed out")
+                    # A clean POLLOUT is a made connection; only an error bit needs
+                    # SO_ERROR (the refusal's errno): one system call fewer per connect.
+                    error = 0
+                    if ready[0][1] & _POLL_TROUBLE:
+                        error = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+                if error:
+                    raise OSError(error, os.strerror(error))
             except BaseException:
                 sock.close()
                 raise
@@ -575,8 +580,9 @@ class Transport:
                 sock = socket.create_connection((self.host, self.port), timeout=remaining)
             except UnicodeError as exc:  # the IDNA codec rejects the name; not an OSError
                 raise OSError(errno.EINVAL, f"bad host name {self.host[:40]!r}: {exc}") from exc
+            sock.settimeout(0)  # non-blocking, as a link's socket is
         try:  # noqa: SIM105 - once per connection; cheaper than contextlib.suppress
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.setsockopt(_IPPROTO_TCP, _TCP_NODELAY, 1)
         except OSError:  # not every socket family has it; it only costs latency
             pass
         return sock
@@ -704,13 +710,13 @@ class Transport:
         # link() spelled out: this is every routine's path, and a generator-based
         # context manager costs more than the rest of the bookkeeping together.
         lock = self._lock
-        if not lock.acquire(blocking=False):
+        if not lock.acquire(False):  # (positional: a keyword costs the C call more)
             self._acquire(deadline)
         try:
             link = self._take_link(deadline)
             reply = None
             try:
-                reply = link.exchange(request, deadline)
+                reply = link._exchange(link.conn.send(request), request, deadline)  # exchange()
             finally:
                 self._put_back(link, reply is not None)
             return reply

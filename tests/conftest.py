@@ -39,6 +39,19 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 _BASE: EkiConfig = load_config(bundled_config_path())
 
+# The asyncio tests' event loop: the standard library's, or uvloop's with
+# MMKUKA_TEST_LOOP=uvloop (CI runs tests/aio both ways: the transport waits for a reply
+# with the standard loop's own selector calls, on other loops with loop.sock_recv).
+TEST_LOOP = os.environ.get("MMKUKA_TEST_LOOP", "asyncio")
+if TEST_LOOP == "uvloop":
+    import asyncio
+
+    import uvloop
+
+    asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
+elif TEST_LOOP != "asyncio":
+    raise RuntimeError(f"MMKUKA_TEST_LOOP={TEST_LOOP!r}: use 'asyncio' or 'uvloop'")
+
 
 class NonLoopbackConnect(AssertionError):
     """A test tried to open a connection to an address other than loopback."""

@@ -106,7 +106,7 @@ def check_eos(eos: tuple[bytes, ...]) -> tuple[bytes, ...]:
     return eos
 
 
-_Search = Callable[[bytearray, int], "re.Match[bytes] | None"]
+_Search = Callable[[bytes | bytearray, int], "re.Match[bytes] | None"]
 _PREPARED: dict[tuple[bytes, ...], tuple[_Search, int]] = {}
 
 
@@ -212,6 +212,26 @@ class LineBuffer:
                 partial=True,
             )
 
+    def take_record(self, data: bytes) -> tuple[bytes, bytes] | None:
+        """:meth:`feed` then :meth:`next_raw_record`, in one step.
+
+        The usual case on a request/reply connection (nothing held, and ``data`` one
+        whole record) is framed in ``data`` itself, with no copy through the buffer.
+
+        Raises:
+            RemoteProtocolError: as :meth:`feed` and :meth:`next_raw_record`.
+        """
+        if type(data) is bytes and not self._buf and not self._lead and not self._eof:
+            found = self._search(data, 0)
+            if found is not None:
+                pos, end = found.span()
+                if end == len(data) and pos <= self._limit:
+                    record = data[:pos].strip(_PADDING)
+                    if record:
+                        return data, record
+        self.feed(data)
+        return self.next_raw_record()
+
     def next_record(self) -> bytes | None:
         """Return the next complete record (stripped), or ``None`` when more data is needed."""
         found = self.next_raw_record()
@@ -261,6 +281,8 @@ class LineBuffer:
     def has_record(self) -> bool:
         """True if a complete, non-empty record is held (KUKA's receive flag)."""
         buf, pos = self._buf, 0
+        if not buf:
+            return False  # the usual case once a reply was taken
         while pos < len(buf):
             found = self._find_from(pos)
             if found is None:

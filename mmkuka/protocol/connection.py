@@ -116,7 +116,9 @@ class Connection:
         closed: the peer closed its side.
     """
 
-    __slots__ = ("_asked", "_buffer", "_early", "_failed", "_relay", "closed", "codec", "role")
+    __slots__ = (
+        "_asked", "_buffer", "_drives", "_early", "_failed", "_relay", "closed", "codec", "role",
+    )  # fmt: skip
 
     def __init__(
         self,
@@ -139,6 +141,7 @@ class Connection:
         # routine is unknown). A robot that drives the connection has at most one.
         self._asked: collections.deque[str | None] = collections.deque()
         self._relay = relay
+        self._drives = role is Role.ROBOT and not relay  # a robot that sends its requests
         self.closed = False
         self._failed = False
         self._early = False  # robot: bytes arrived while no request was outstanding
@@ -260,6 +263,30 @@ class Connection:
             self._failed = True
             raise
 
+    def receive(self, data: bytes) -> Event | _NeedData:
+        """:meth:`receive_data` then :meth:`next_event`, in one step: what a driver
+        does when bytes arrive.
+
+        Raises:
+            RemoteProtocolError: as those two.
+            RequestError: as :meth:`next_event`.
+        """
+        if data and self._drives and self._asked and not self._early:
+            # The reply to the request outstanding: framed without a copy in the usual
+            # case (see LineBuffer.take_record).
+            try:
+                found = self._buffer.take_record(data)
+            except RemoteProtocolError:
+                self._failed = True
+                raise
+            if found is not None:
+                return self._reply(found[0], found[1], self._asked.popleft())
+            if not self.closed:
+                return NEED_DATA
+            return self.next_event()
+        self.receive_data(data)
+        return self.next_event()
+
     def next_event(self) -> Event | _NeedData:
         """The next event from the peer, or :data:`NEED_DATA`.
 
@@ -302,6 +329,10 @@ class Connection:
             raise RemoteProtocolError(
                 f"the server sent {raw[:80]!r} {what}; it cannot be the reply", raw=raw
             )
+        return self._reply(raw, record, routine)
+
+    def _reply(self, raw: bytes, record: bytes, routine: str | None) -> Reply:
+        """The reply event for a record; one that does not decode fails the connection."""
         try:
             return self.codec.decode_reply(record, routine, raw)
         except RemoteProtocolError as exc:
@@ -319,7 +350,8 @@ class Connection:
         outstanding, and while unread bytes are held (a stray extra reply would be
         taken for the answer to the next request).
         """
-        return not (self.closed or self._failed or self._asked or self._buffer.pending)
+        # (the buffer's bytes read directly: this is asked before every persistent call)
+        return not (self.closed or self._failed or self._asked or self._buffer._buf)
 
     @property
     def pending(self) -> int:
@@ -328,7 +360,8 @@ class Connection:
 
     def has_record(self) -> bool:
         """True if a complete record is held unread (KUKA's receive flag)."""
-        return self._buffer.has_record()
+        buffer = self._buffer
+        return bool(buffer._buf) and buffer.has_record()  # (asked after every reply)
 
     def held(self) -> bytes:
         """A copy of the bytes received and not yet part of an event."""

@@ -270,3 +270,82 @@ def test_roles_refuse_the_other_sides_events() -> None:
     robot = Connection(Role.ROBOT)
     with pytest.raises(LocalProtocolError):
         robot.send(Refusal("800", 8002))
+
+
+def _outcome(step: object) -> object:
+    """An event or an error, as something to compare."""
+    if isinstance(step, Reply):
+        return ("reply", step.routine, step.status, dict(step.outputs), step.raw)
+    if isinstance(step, Exception):
+        return (type(step).__name__, str(step), getattr(step, "raw", None))
+    return step
+
+
+def _drive(conn: Connection, chunks: list[bytes], combined: bool) -> list[object]:
+    """Feed ``chunks`` one at a time; every event (or the first error) after each."""
+    out: list[object] = []
+    for chunk in chunks:
+        try:
+            if combined:
+                first = conn.receive(chunk)
+                if first is NEED_DATA:
+                    continue
+                out.append(_outcome(first))
+                if isinstance(first, ConnectionClosed):
+                    continue
+            else:
+                conn.receive_data(chunk)
+            for _ in range(10):  # bounded: a stream here holds at most two records
+                event = conn.next_event()
+                if event is NEED_DATA:
+                    break
+                out.append(_outcome(event))
+                if isinstance(event, ConnectionClosed):
+                    break
+        except (RemoteProtocolError, RequestError) as exc:
+            out.append(_outcome(exc))
+            break
+    return [*out, ("state", conn.reusable, conn.pending, conn.has_record(), conn.closed)]
+
+
+RECEIVED = [
+    b"803,8102,1,2,3,4\r\n",
+    b"\x00\x00803,8102,1,2,3,4\x00\r\n",
+    b"\r\n803,8102,1,2,3,4\r\n",  # a blank record first
+    b"803,8102,1,2,3,4\r\n803,8102,1,2,3,4\r\n",  # an extra reply
+    b"803,8102,1,2,3,4\r",  # CR alone ends it
+    b"803,8102,1,0\r\n",  # too few outputs
+    b"802,8101\r\n",  # another command's echo
+    b"803,81\xff2\r\n",  # not ASCII
+    b"803," + b"8" * 40 + b"\r\n",  # over the limit
+    b"803,8102,1,2",  # unfinished, then closed
+]
+
+
+@pytest.mark.parametrize("stream", RECEIVED, ids=range(len(RECEIVED)))
+def test_receive_is_receive_data_then_next_event(stream: bytes) -> None:
+    """The one-step receive() gives what the two steps give, split at every byte, with
+    and without the peer closing after the stream."""
+    for cut in range(len(stream) + 1):
+        for close in (False, True):
+            chunks = [part for part in (stream[:cut], stream[cut:]) if part]
+            if close:
+                chunks.append(b"")
+            seen = []
+            for combined in (True, False):
+                robot = Connection(Role.ROBOT, limit=32)
+                robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+                seen.append(_drive(robot, chunks, combined))
+            assert seen[0] == seen[1], (cut, close)
+
+
+def test_receive_on_the_server_side_and_before_any_request() -> None:
+    """receive() also serves the other cases (the two-step path, one call)."""
+    server = Connection(Role.SERVER)
+    request = server.receive(b"802,1,2\r\n")
+    assert isinstance(request, Request) and request.routine == "MSR_Measure_Feature"
+    robot = Connection(Role.ROBOT)
+    with pytest.raises(RemoteProtocolError, match="before any request was sent"):
+        robot.receive(b"803,8102,0,5,5,5\r\n")  # unasked: it cannot be a reply
+    with pytest.raises(LocalProtocolError, match="closed or failed"):
+        robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
