@@ -219,6 +219,21 @@ def test_hostile_arguments_are_refused_before_connecting(make_server: MakeServer
     assert server.connection_count == 0 and server.received == b""
 
 
+def test_a_refused_argument_leaves_no_stale_exchange(make_server: MakeServer) -> None:
+    """After a refused argument, ``client.last_exchange`` is None, not the call before."""
+    server = make_server([Serve()])
+
+    async def body() -> None:
+        session = await init(server.port)
+        assert await session.MSR_Measure_Feature(1, 1) == 8101
+        assert session.client.last_exchange is not None
+        with pytest.raises(InvalidArgument):
+            await session.MSR_Measure_Feature(1, 1000)
+        assert session.client.last_exchange is None
+
+    run(body())
+
+
 # -- flags -------------------------------------------------------------------------------
 
 

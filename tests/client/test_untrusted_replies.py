@@ -15,10 +15,18 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+import pytest
 from fault_matrix import BANNER_SCRIPT, assert_banner_refused, hold_at_open
 from scripted_server import HOST, ScriptedServer, reply
 
-from mmkuka import FailedCount, KrlSession, MM_Init_Socket, MsrError, RemoteProtocolError
+from mmkuka import (
+    FailedCount,
+    InvalidArgument,
+    KrlSession,
+    MM_Init_Socket,
+    MsrError,
+    RemoteProtocolError,
+)
 
 MakeServer = Callable[..., ScriptedServer]
 MakeSession = Callable[..., KrlSession]
@@ -67,3 +75,16 @@ def test_an_unlisted_error_status_is_passed_through(
     error = session.last_error
     assert isinstance(error, MsrError) and error.status == 8999
     assert str(error) == "MSR_End_Measure(Robot_ID=1) failed with status 8999: unknown status code"
+
+
+def test_a_refused_argument_leaves_no_stale_exchange(
+    make_server: MakeServer, make_session: MakeSession
+) -> None:
+    """After a refused argument, ``client.last_exchange`` is None, not the call before."""
+    server = make_server(reply(b"802,8101\r\n"))
+    session = make_session(server.port)
+    assert session.MSR_Measure_Feature(1, 1) == 8101
+    assert session.client.last_exchange is not None
+    with pytest.raises(InvalidArgument):
+        session.MSR_Measure_Feature(1, 1000)
+    assert session.client.last_exchange is None
