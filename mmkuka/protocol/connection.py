@@ -61,6 +61,12 @@ class Role(enum.Enum):
     """The Mech-Metrics (or emulator) end, which receives requests and sends replies."""
 
 
+# Compared with at every event: a module global is cheaper to read than an enum member
+# (Python 3.11's EnumType.__getattr__ runs on every ``Role.ROBOT``).
+_ROBOT: Final = Role.ROBOT
+_SERVER: Final = Role.SERVER
+
+
 class _NeedData:
     __slots__ = ()
 
@@ -177,7 +183,7 @@ class Connection:
             LocalProtocolError: the event does not fit the role or the state.
             InvalidArgument: a request argument breaks its rule.
         """
-        if self.role is Role.ROBOT:
+        if self.role is _ROBOT:
             if not isinstance(event, Request):
                 raise LocalProtocolError(f"a robot connection sends requests, not {event!r}")
             if self._relay:
@@ -205,7 +211,7 @@ class Connection:
             LocalProtocolError: as for :meth:`send`.
             RemoteProtocolError: bytes arrived before anything was sent.
         """
-        if self.role is not Role.ROBOT:
+        if self.role is not _ROBOT:
             raise LocalProtocolError("send_raw() is for the robot role")
         self._check_can_send(routine or "the line")
         self._asked.append(routine)
@@ -248,7 +254,7 @@ class Connection:
         if not data:
             self.closed = True
             return
-        if not self._asked and self.role is Role.ROBOT and not self._relay:
+        if not self._asked and self.role is _ROBOT and not self._relay:
             if not self._buffer.pending and not data.strip(PADDING):
                 # Padding, or the LF of a CR LF whose CR already ended the reply
                 # (CR alone is an end string): part of no record, so dropped.
@@ -288,7 +294,7 @@ class Connection:
             self._failed = True
             raise
         raw, record = found
-        if self.role is Role.SERVER:
+        if self.role is _SERVER:
             request = self.codec.decode_request(record, raw)  # RequestError: goes on
             self._asked.append(request.routine)
             return request
@@ -324,7 +330,7 @@ class Connection:
     @property
     def pending(self) -> int:
         """Bytes received and not yet part of a returned event."""
-        return self._buffer.pending
+        return len(self._buffer._buf)  # LineBuffer.pending, one property call fewer
 
     def has_record(self) -> bool:
         """True if a complete record is held unread (KUKA's receive flag)."""
