@@ -253,11 +253,17 @@ class FaultPlan:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._active: list[_Active] = []
+        self.armed = False
+        """True if any fault is armed (kept with the list: every request reads it).
+
+        Read without the lock: a fault armed from another thread at this moment
+        applies from the next request."""
 
     def add(self, fault: Fault) -> Fault:
         """Arm ``fault``; returns it (for :meth:`remove`)."""
         with self._lock:
             self._active.append(_Active(fault))
+            self.armed = True
         return fault
 
     def remove(self, fault: Fault) -> bool:
@@ -266,6 +272,7 @@ class FaultPlan:
             for i, active in enumerate(self._active):
                 if active.fault == fault:
                     del self._active[i]
+                    self.armed = bool(self._active)
                     return True
         return False
 
@@ -273,6 +280,7 @@ class FaultPlan:
         """Disarm every fault."""
         with self._lock:
             self._active.clear()
+            self.armed = False
 
     @property
     def faults(self) -> list[Fault]:
@@ -289,15 +297,6 @@ class FaultPlan:
         """
         with self._lock:
             return [(a.fault, a.seen, a.fired) for a in self._active]
-
-    @property
-    def armed(self) -> bool:
-        """True if any fault is armed.
-
-        Read without the lock: a fault armed from another thread at this moment
-        applies from the next request.
-        """
-        return bool(self._active)
 
     def match(self, routine: str | None, part: int | None) -> Fault | None:
         """Return the fault that fires for this request (and count it), or None."""
@@ -316,5 +315,6 @@ class FaultPlan:
                 active.fired += 1
                 if fault.count is not None and active.fired >= fault.count:
                     del self._active[i]
+                    self.armed = bool(self._active)
                 return fault
         return None
