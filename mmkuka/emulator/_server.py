@@ -96,6 +96,7 @@ _OVERSIZE_DEFAULT = 70_000  # over the robot's largest BUFFSIZE (65534)
 _MEMO_SIZE = 4096  # distinct request lines (and replies) remembered; then forgotten at once
 _STOP_ROUNDS = 100  # bounded shutdown: loop turns given to connections to close
 _UNSET: Final[Any] = object()  # not asked for yet
+_INFO = logging.INFO  # read per reply: a module global, not the logging module's
 
 
 def _resolve(host: str, port: int) -> tuple[socket.AddressFamily, tuple[Any, ...]]:
@@ -364,6 +365,9 @@ class Emulator:
         # The protocol for the next connection, made while the last reply travels.
         self._spare: _Link | None = None
         self._delays = dict(self.cell.delays)
+        # No replay, no cell delay and (see _start) no log: a request is answered the
+        # short way unless a fault is armed (_Link._answer).
+        self._plain = self.replay is None and not self._delays
         # A flood of refusals must not become a flood of lines (see mmkuka._ratelimit).
         # (``log`` is the trace-file argument here; the module logger is named.)
         logger = logging.getLogger("mmkuka.emulator.server")
@@ -475,6 +479,7 @@ class Emulator:
                 self._tracer = WireTracer(
                     self._writer, source="emulator", profile=self.profile, limit=self.buffer_limit
                 )
+                self._plain = False
         except BaseException:
             sock.close()
             raise
@@ -765,18 +770,21 @@ class Emulator:
             self._recorded(link, made)
         self._recorded(link, (exchange,))
 
-    def _record(self, link: _Link, replied_at: float) -> list[tuple[Any, ...]]:
+    def _record(self, link: _Link, replied_at: float) -> Sequence[tuple[Any, ...]]:
         """Append the exchanges of ``link`` that wait for their replies to be written
         (``_exchanges_lock`` held); returns them."""
         unrecorded = link.unrecorded
+        peername = link._peername
+        if peername is _UNSET:  # asked for once (the property), then read as it is
+            peername = link.peername
         if len(unrecorded) == 1:  # the usual case
             raw, reply, routine, status, received_at = unrecorded.pop()
-            exchange = (link.id, link.peername, raw, reply, routine, status, None, received_at,
+            exchange = (link.id, peername, raw, reply, routine, status, None, received_at,
                         replied_at)  # fmt: skip
             self._exchanges.append(exchange)
-            return [exchange]
+            return (exchange,)
         made = [
-            (link.id, link.peername, raw, reply, routine, status, None, received_at, replied_at)
+            (link.id, peername, raw, reply, routine, status, None, received_at, replied_at)
             for raw, reply, routine, status, received_at in unrecorded
         ]
         unrecorded.clear()
@@ -1101,15 +1109,24 @@ class _Link(asyncio.Protocol):
                 log.exception("connection %d from %s failed", self.id, self.peer)
                 self._failed()
                 break
-            if (self._out or self.unrecorded) and not conn.pending:
+            if not conn.pending:
                 # Nothing more held (a lone request, the usual case): the reply goes out
                 # now, and the bookkeeping below is done while it travels.
-                self._flush()
+                if self._out or self.unrecorded:
+                    self._flush()
+                if not (self._eof or self._backlog or self._read_paused):
+                    break  # next_event() would say NEED_DATA, with nothing to resume
         if self._out or self.unrecorded:
             self._flush()
         emu = self._emu
         if answered and not self._lost:
-            emu._watch(self)
+            # emu._watch(self), inline (once per slice: every request of a connection
+            # per command, or of a persistent one, passes here)
+            idle = emu._idle
+            idle.pop(self, None)
+            idle[self] = emu._clock() + emu.idle_timeout
+            if emu._idle_timer is None:
+                emu._arm_idle()
         if emu._spare is None:  # the next connection's protocol, made while this travels
             emu._spare = _Link(emu)
 
@@ -1129,6 +1146,13 @@ class _Link(asyncio.Protocol):
     def _answer(self, event: Request | RequestError) -> None:
         emu = self._emu
         received_at = time.time()
+        if emu._plain and isinstance(event, Request) and not (emu.faults.armed or self.gone):
+            # The usual case, in short: no log, replay, delay or fault; the client there.
+            answered, data = emu._reply_to(self.conn, event, None)
+            # Recorded as the reply is written (_flush), not before: the reply first.
+            self.unrecorded.append((event.raw, data, event.routine, answered.status, received_at))
+            self._out += data
+            return
         routine: str | None
         raw = event.raw
         if isinstance(event, Request):
@@ -1265,12 +1289,16 @@ class _Link(asyncio.Protocol):
                 self._write(data)
             return
         emu = self._emu
-        with emu._exchanges_lock:
+        lock = emu._exchanges_lock
+        lock.acquire()  # not `with`: half the cost on Python 3.11, and this runs per reply
+        try:
             if self._out:
                 data, self._out = self._out, b""
                 self._write(data)
             made = emu._record(self, time.time())
-        if emu.listeners or log.isEnabledFor(logging.INFO):
+        finally:
+            lock.release()
+        if emu.listeners or log.isEnabledFor(_INFO):
             emu._recorded(self, made)
 
     def _write(self, data: bytes) -> bool:

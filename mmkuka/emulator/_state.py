@@ -559,7 +559,9 @@ class CellState:
                 self._version += 1
                 return self._switch_project(int(args["Job"]))
         handler = _HANDLERS[routine]
-        with self._lock:
+        lock = self._lock
+        lock.acquire()  # not `with`: half the cost on Python 3.11 (every request passes here)
+        try:
             self._version += 1
             if self._active is None:
                 return _NO_PROJECT, {}
@@ -568,6 +570,8 @@ class CellState:
             if part is None or (part.projects is not None and self._active not in part.projects):
                 return _NO_PART, {}
             return handler(self, part, args)
+        finally:
+            lock.release()
 
     def _ok(self, routine: str, outputs: dict[str, FieldValue] | None = None) -> Answer:
         return self._success[routine], outputs or {}
