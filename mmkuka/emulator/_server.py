@@ -97,6 +97,7 @@ _MEMO_SIZE = 4096  # distinct request lines (and replies) remembered; then forgo
 _STOP_ROUNDS = 100  # bounded shutdown: loop turns given to connections to close
 _UNSET: Final[Any] = object()  # not asked for yet
 _INFO = logging.INFO  # read per reply: a module global, not the logging module's
+_SERVER = Role.SERVER  # read per connection (an enum member costs more on Python 3.11)
 
 
 def _resolve(host: str, port: int) -> tuple[socket.AddressFamily, tuple[Any, ...]]:
@@ -928,32 +929,37 @@ class _Link(asyncio.Protocol):
     read its replies).
     """
 
-    # Defaults for a new connection (class attributes: a connection is made per KUKA
-    # command, and setting fewer attributes per instance is measurably cheaper).
-    transport: asyncio.Transport | None = None
-    id = 0
-    _peername: Any = _UNSET  # as the transport gives it, asked for when first needed
-    _peer: str | None = None  # its text, made when needed
-    gone = False  # a reply could not be delivered: the rest are not sent
-    _backlog = b""  # read from the socket, not yet given to the connection
-    _out = b""  # replies of the current slice, written at its end
-    _next: asyncio.Handle | None = None  # the next slice, scheduled
-    _wait: asyncio.Task[None] | None = None  # a reply being delayed
-    _eof = False  # the peer closed its side (or the transport is gone)
-    _lost = False  # the transport is gone
-    _closing = False  # this side ends the connection; held requests are dropped
-    _finished = False
-    _counted = False  # counts against max_connections
-    _note: str | None = None  # why it ended (the log's close note)
-    _read_paused = False
-    _write_paused = False
+    # Slots: every read of a connection's state (a dozen per request) is a slot read,
+    # which Python 3.11 specialises; a class default read through an instance is not.
+    __slots__ = (
+        "_backlog", "_closing", "_counted", "_emu", "_eof", "_finished", "_lost", "_next",
+        "_note", "_out", "_peer", "_peername", "_read_paused", "_wait", "_write_paused",
+        "conn", "gone", "id", "transport", "unrecorded",
+    )  # fmt: skip
 
     def __init__(self, emulator: Emulator) -> None:
         self._emu = emulator
-        self.conn = Connection(Role.SERVER, emulator.codec, limit=emulator.buffer_limit)
+        self.conn = Connection(_SERVER, emulator.codec, limit=emulator.buffer_limit)
         # Exchanges answered whose replies wait in _out: (raw, reply, routine, status,
         # received_at), recorded as the reply is written (see _flush).
         self.unrecorded: list[tuple[bytes, bytes, str | None, int | None, float]] = []
+        self.transport: asyncio.Transport | None = None
+        self.id = 0
+        self._peername: Any = _UNSET  # as the transport gives it, asked for when first needed
+        self._peer: str | None = None  # its text, made when needed
+        self.gone = False  # a reply could not be delivered: the rest are not sent
+        self._backlog = b""  # read from the socket, not yet given to the connection
+        self._out = b""  # replies of the current slice, written at its end
+        self._next: asyncio.Handle | None = None  # the next slice, scheduled
+        self._wait: asyncio.Task[None] | None = None  # a reply being delayed
+        self._eof = False  # the peer closed its side (or the transport is gone)
+        self._lost = False  # the transport is gone
+        self._closing = False  # this side ends the connection; held requests are dropped
+        self._finished = False
+        self._counted = False  # counts against max_connections
+        self._note: str | None = None  # why it ended (the log's close note)
+        self._read_paused = False
+        self._write_paused = False
 
     @property
     def peername(self) -> Any:
