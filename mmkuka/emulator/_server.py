@@ -888,11 +888,11 @@ class Emulator:
 
     # -- idle deadlines ---------------------------------------------------------------
 
-    def _watch(self, link: _Link, new: bool = False) -> None:
-        """(Re)start ``link``'s idle deadline: it moves to the end of the queue."""
+    def _watch(self, link: _Link) -> None:
+        """(Re)start ``link``'s idle deadline: it moves to the end of the queue (inline
+        in _Link.connection_made and _Link._work, which run per request)."""
         idle = self._idle
-        if not new:
-            idle.pop(link, None)
+        idle.pop(link, None)
         idle[link] = self._clock() + self.idle_timeout
         if self._idle_timer is None:
             self._arm_idle()
@@ -1006,7 +1006,7 @@ class _Link(asyncio.Protocol):
             return
         emu._connections += 1
         self._counted = True
-        idle = emu._idle  # emu._watch(self, new=True), inline: before the first answer
+        idle = emu._idle  # emu._watch(self), inline (a new link is in no queue yet)
         idle[self] = emu._clock() + emu.idle_timeout
         if emu._idle_timer is None:
             emu._arm_idle()
