@@ -96,6 +96,8 @@ _OVERSIZE_DEFAULT = 70_000  # over the robot's largest BUFFSIZE (65534)
 _MEMO_SIZE = 4096  # distinct request lines (and replies) remembered; then forgotten at once
 _STOP_ROUNDS = 100  # bounded shutdown: loop turns given to connections to close
 _UNSET: Final[Any] = object()  # not asked for yet
+_INFO = logging.INFO  # read per reply: a module global, not the logging module's
+_SERVER = Role.SERVER  # read per connection (an enum member costs more on Python 3.11)
 
 
 def _resolve(host: str, port: int) -> tuple[socket.AddressFamily, tuple[Any, ...]]:
@@ -364,6 +366,9 @@ class Emulator:
         # The protocol for the next connection, made while the last reply travels.
         self._spare: _Link | None = None
         self._delays = dict(self.cell.delays)
+        # No replay, no cell delay and (see _start) no log: a request is answered the
+        # short way unless a fault is armed (_Link._answer).
+        self._plain = self.replay is None and not self._delays
         # A flood of refusals must not become a flood of lines (see mmkuka._ratelimit).
         # (``log`` is the trace-file argument here; the module logger is named.)
         logger = logging.getLogger("mmkuka.emulator.server")
@@ -475,6 +480,7 @@ class Emulator:
                 self._tracer = WireTracer(
                     self._writer, source="emulator", profile=self.profile, limit=self.buffer_limit
                 )
+                self._plain = False
         except BaseException:
             sock.close()
             raise
@@ -765,18 +771,21 @@ class Emulator:
             self._recorded(link, made)
         self._recorded(link, (exchange,))
 
-    def _record(self, link: _Link, replied_at: float) -> list[tuple[Any, ...]]:
+    def _record(self, link: _Link, replied_at: float) -> Sequence[tuple[Any, ...]]:
         """Append the exchanges of ``link`` that wait for their replies to be written
         (``_exchanges_lock`` held); returns them."""
         unrecorded = link.unrecorded
+        peername = link._peername
+        if peername is _UNSET:  # asked for once (the property), then read as it is
+            peername = link.peername
         if len(unrecorded) == 1:  # the usual case
             raw, reply, routine, status, received_at = unrecorded.pop()
-            exchange = (link.id, link.peername, raw, reply, routine, status, None, received_at,
+            exchange = (link.id, peername, raw, reply, routine, status, None, received_at,
                         replied_at)  # fmt: skip
             self._exchanges.append(exchange)
-            return [exchange]
+            return (exchange,)
         made = [
-            (link.id, link.peername, raw, reply, routine, status, None, received_at, replied_at)
+            (link.id, peername, raw, reply, routine, status, None, received_at, replied_at)
             for raw, reply, routine, status, received_at in unrecorded
         ]
         unrecorded.clear()
@@ -879,11 +888,11 @@ class Emulator:
 
     # -- idle deadlines ---------------------------------------------------------------
 
-    def _watch(self, link: _Link, new: bool = False) -> None:
-        """(Re)start ``link``'s idle deadline: it moves to the end of the queue."""
+    def _watch(self, link: _Link) -> None:
+        """(Re)start ``link``'s idle deadline: it moves to the end of the queue (inline
+        in _Link.connection_made and _Link._work, which run per request)."""
         idle = self._idle
-        if not new:
-            idle.pop(link, None)
+        idle.pop(link, None)
         idle[link] = self._clock() + self.idle_timeout
         if self._idle_timer is None:
             self._arm_idle()
@@ -920,32 +929,37 @@ class _Link(asyncio.Protocol):
     read its replies).
     """
 
-    # Defaults for a new connection (class attributes: a connection is made per KUKA
-    # command, and setting fewer attributes per instance is measurably cheaper).
-    transport: asyncio.Transport | None = None
-    id = 0
-    _peername: Any = _UNSET  # as the transport gives it, asked for when first needed
-    _peer: str | None = None  # its text, made when needed
-    gone = False  # a reply could not be delivered: the rest are not sent
-    _backlog = b""  # read from the socket, not yet given to the connection
-    _out = b""  # replies of the current slice, written at its end
-    _next: asyncio.Handle | None = None  # the next slice, scheduled
-    _wait: asyncio.Task[None] | None = None  # a reply being delayed
-    _eof = False  # the peer closed its side (or the transport is gone)
-    _lost = False  # the transport is gone
-    _closing = False  # this side ends the connection; held requests are dropped
-    _finished = False
-    _counted = False  # counts against max_connections
-    _note: str | None = None  # why it ended (the log's close note)
-    _read_paused = False
-    _write_paused = False
+    # Slots: every read of a connection's state (a dozen per request) is a slot read,
+    # which Python 3.11 specialises; a class default read through an instance is not.
+    __slots__ = (
+        "_backlog", "_closing", "_counted", "_emu", "_eof", "_finished", "_lost", "_next",
+        "_note", "_out", "_peer", "_peername", "_read_paused", "_wait", "_write_paused",
+        "conn", "gone", "id", "transport", "unrecorded",
+    )  # fmt: skip
 
     def __init__(self, emulator: Emulator) -> None:
         self._emu = emulator
-        self.conn = Connection(Role.SERVER, emulator.codec, limit=emulator.buffer_limit)
+        self.conn = Connection(_SERVER, emulator.codec, limit=emulator.buffer_limit)
         # Exchanges answered whose replies wait in _out: (raw, reply, routine, status,
         # received_at), recorded as the reply is written (see _flush).
         self.unrecorded: list[tuple[bytes, bytes, str | None, int | None, float]] = []
+        self.transport: asyncio.Transport | None = None
+        self.id = 0
+        self._peername: Any = _UNSET  # as the transport gives it, asked for when first needed
+        self._peer: str | None = None  # its text, made when needed
+        self.gone = False  # a reply could not be delivered: the rest are not sent
+        self._backlog = b""  # read from the socket, not yet given to the connection
+        self._out = b""  # replies of the current slice, written at its end
+        self._next: asyncio.Handle | None = None  # the next slice, scheduled
+        self._wait: asyncio.Task[None] | None = None  # a reply being delayed
+        self._eof = False  # the peer closed its side (or the transport is gone)
+        self._lost = False  # the transport is gone
+        self._closing = False  # this side ends the connection; held requests are dropped
+        self._finished = False
+        self._counted = False  # counts against max_connections
+        self._note: str | None = None  # why it ended (the log's close note)
+        self._read_paused = False
+        self._write_paused = False
 
     @property
     def peername(self) -> Any:
@@ -992,7 +1006,7 @@ class _Link(asyncio.Protocol):
             return
         emu._connections += 1
         self._counted = True
-        idle = emu._idle  # emu._watch(self, new=True), inline: before the first answer
+        idle = emu._idle  # emu._watch(self), inline (a new link is in no queue yet)
         idle[self] = emu._clock() + emu.idle_timeout
         if emu._idle_timer is None:
             emu._arm_idle()
@@ -1101,15 +1115,24 @@ class _Link(asyncio.Protocol):
                 log.exception("connection %d from %s failed", self.id, self.peer)
                 self._failed()
                 break
-            if (self._out or self.unrecorded) and not conn.pending:
+            if not conn.pending:
                 # Nothing more held (a lone request, the usual case): the reply goes out
                 # now, and the bookkeeping below is done while it travels.
-                self._flush()
+                if self._out or self.unrecorded:
+                    self._flush()
+                if not (self._eof or self._backlog or self._read_paused):
+                    break  # next_event() would say NEED_DATA, with nothing to resume
         if self._out or self.unrecorded:
             self._flush()
         emu = self._emu
         if answered and not self._lost:
-            emu._watch(self)
+            # emu._watch(self), inline (once per slice: every request of a connection
+            # per command, or of a persistent one, passes here)
+            idle = emu._idle
+            idle.pop(self, None)
+            idle[self] = emu._clock() + emu.idle_timeout
+            if emu._idle_timer is None:
+                emu._arm_idle()
         if emu._spare is None:  # the next connection's protocol, made while this travels
             emu._spare = _Link(emu)
 
@@ -1129,6 +1152,13 @@ class _Link(asyncio.Protocol):
     def _answer(self, event: Request | RequestError) -> None:
         emu = self._emu
         received_at = time.time()
+        if emu._plain and isinstance(event, Request) and not (emu.faults.armed or self.gone):
+            # The usual case, in short: no log, replay, delay or fault; the client there.
+            answered, data = emu._reply_to(self.conn, event, None)
+            # Recorded as the reply is written (_flush), not before: the reply first.
+            self.unrecorded.append((event.raw, data, event.routine, answered.status, received_at))
+            self._out += data
+            return
         routine: str | None
         raw = event.raw
         if isinstance(event, Request):
@@ -1265,12 +1295,16 @@ class _Link(asyncio.Protocol):
                 self._write(data)
             return
         emu = self._emu
-        with emu._exchanges_lock:
+        lock = emu._exchanges_lock
+        lock.acquire()  # not `with`: half the cost on Python 3.11, and this runs per reply
+        try:
             if self._out:
                 data, self._out = self._out, b""
                 self._write(data)
             made = emu._record(self, time.time())
-        if emu.listeners or log.isEnabledFor(logging.INFO):
+        finally:
+            lock.release()
+        if emu.listeners or log.isEnabledFor(_INFO):
             emu._recorded(self, made)
 
     def _write(self, data: bytes) -> bool:
