@@ -29,7 +29,6 @@ from __future__ import annotations
 import asyncio
 import asyncio.selector_events
 import contextlib
-import enum
 import errno
 import logging
 import os
@@ -38,7 +37,7 @@ import socket
 import sys
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any, NoReturn, Protocol, cast
+from typing import Any, Final, NoReturn, Protocol, cast
 
 import tenacity
 
@@ -103,11 +102,14 @@ def _wake(future: asyncio.Future[None]) -> None:
         future.set_result(None)
 
 
-class _Phase(enum.Enum):
-    LOCK = "waiting for another routine"
-    CONNECT = "connecting"
-    SEND = "sending"
-    RECEIVE = "receiving"
+class _Phase:
+    """Where a routine stands: plain strings (an ``enum`` member read costs five times
+    as much on Python 3.11, and the phase changes several times per routine)."""
+
+    LOCK: Final = "waiting for another routine"
+    CONNECT: Final = "connecting"
+    SEND: Final = "sending"
+    RECEIVE: Final = "receiving"
 
 
 class _Routine:
@@ -137,7 +139,7 @@ class _Routine:
         loop: asyncio.AbstractEventLoop,
         deadline: float,
         connect_timeout: float = 0.0,
-        phase: _Phase = _Phase.LOCK,
+        phase: str = _Phase.LOCK,
     ) -> None:
         now = time.monotonic()
         self.loop = loop  # (each get_running_loop() costs a getpid() system call)

@@ -175,6 +175,7 @@ _NONBLOCK: int = getattr(socket, "SOCK_NONBLOCK", 0)
 _NONBLOCKING_STREAM = socket.SOCK_STREAM | _NONBLOCK
 _socket_close = _socket.socket.close
 _monotonic = time.monotonic
+_ROBOT = Role.ROBOT  # (an enum member read costs five plain reads on Python 3.11)
 _POLLIN, _POLLOUT = select.POLLIN, select.POLLOUT
 _IPPROTO_TCP, _TCP_NODELAY = socket.IPPROTO_TCP, socket.TCP_NODELAY
 _IN_PROGRESS = frozenset({errno.EINPROGRESS, errno.EAGAIN, errno.EWOULDBLOCK})
@@ -199,7 +200,7 @@ class Link:
         self._transport = transport
         self._sock: socket.socket | None = sock
         self.conn = Connection(
-            Role.ROBOT, transport.codec, eos=transport.eos, limit=transport.buffer_limit
+            _ROBOT, transport.codec, eos=transport.eos, limit=transport.buffer_limit
         )
         self.id = next(_connection_ids)
         self.peer = transport.peer

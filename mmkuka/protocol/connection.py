@@ -147,7 +147,7 @@ class Connection:
         # routine is unknown). A robot that drives the connection has at most one.
         self._asked: collections.deque[str | None] = collections.deque()
         self._relay = relay
-        self._drives = role is Role.ROBOT and not relay  # a robot that sends its requests
+        self._drives = role is _ROBOT and not relay  # a robot that sends its requests
         self.closed = False
         self._failed = False
         self._early = False  # robot: bytes arrived while no request was outstanding
