@@ -97,9 +97,26 @@ def _connect_ended(sock: socket.socket) -> int:
 
 
 def _wake(future: asyncio.Future[None]) -> None:
-    """The writer callback of a connect in progress: the socket is writable."""
+    """The loop's callback for a socket that became ready."""
     if not future.done():
         future.set_result(None)
+
+
+async def _ready(
+    loop: asyncio.AbstractEventLoop,
+    sock: socket.socket,
+    add: Callable[..., object],
+    remove: Callable[[int], object],
+) -> None:
+    """Wait until the loop finds ``sock`` ready (``add``/``remove``: the loop's
+    reader or writer registration); a cancellation unregisters it too."""
+    ready = loop.create_future()
+    fd = sock.fileno()
+    add(fd, _wake, ready)
+    try:
+        await ready
+    finally:
+        remove(fd)
 
 
 class _Phase:
@@ -293,13 +310,7 @@ class AsyncLink(Link):
                         chunk = sock.recv(_READ_SIZE)
                     except BlockingIOError:
                         # sock_recv()'s wait, without its per-call checks.
-                        readable = loop.create_future()
-                        fd = sock.fileno()
-                        selector._add_reader(fd, _wake, readable)
-                        try:
-                            await readable
-                        finally:
-                            selector._remove_reader(fd)
+                        await _ready(loop, sock, selector._add_reader, selector._remove_reader)
                         continue
             except OSError as exc:
                 raise CommunicationError(f"receive from {self.peer} failed: {exc}") from exc
@@ -355,13 +366,7 @@ class AsyncTransport:
                     if error in _IN_PROGRESS:
                         ended = _connect_ended(sock)
                         if not ended:
-                            writable = loop.create_future()
-                            fd = sock.fileno()
-                            loop.add_writer(fd, _wake, writable)
-                            try:
-                                await writable
-                            finally:
-                                loop.remove_writer(fd)
+                            await _ready(loop, sock, loop.add_writer, loop.remove_writer)
                         # A clean POLLOUT is a made connection (as in the sync
                         # transport); otherwise SO_ERROR has the errno.
                         error = 0
