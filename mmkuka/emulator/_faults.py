@@ -254,10 +254,10 @@ class FaultPlan:
         self._lock = threading.Lock()
         self._active: list[_Active] = []
         self.armed = False
-        """True if any fault is armed (kept with the list: every request reads it).
+        """Whether any fault is armed, kept with the list because every request reads it.
 
-        Read without the lock: a fault armed from another thread at this moment
-        applies from the next request."""
+        It is read without the lock, so a fault armed from another thread at this
+        moment applies from the next request."""
 
     def add(self, fault: Fault) -> Fault:
         """Arm ``fault``; returns it (for :meth:`remove`)."""
