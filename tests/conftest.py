@@ -122,20 +122,66 @@ def _guarded_connect_ex(self: socket.socket, address: Any) -> int:
     return _real_connect_ex(self, address)
 
 
+def _require_loopback_host(host: object) -> None:
+    """For the event-loop calls that take a host (a name or an address)."""
+    text = str(host).split("%", 1)[0]
+    try:
+        loopback = ipaddress.ip_address(text).is_loopback
+    except ValueError:
+        loopback = text == "localhost"
+    if not loopback:
+        raise NonLoopbackConnect(f"a test tried to connect to {host!r}; loopback only")
+
+
+def _uvloop_guards() -> list[tuple[Any, str, Any]]:
+    """``(class, name, guarded)`` for uvloop's loop: its ``sock_connect`` and
+    ``create_connection`` connect in C, past ``socket.socket.connect``. Empty when
+    uvloop is not installed."""
+    try:
+        import uvloop
+    except ImportError:
+        return []
+    loop_class = uvloop.Loop
+    real_sock_connect = loop_class.sock_connect
+    real_create_connection = loop_class.create_connection
+
+    async def sock_connect(self: Any, sock: socket.socket, address: Any) -> None:
+        if sock.family in (socket.AF_INET, socket.AF_INET6):
+            _require_loopback_host(address[0])
+        await real_sock_connect(self, sock, address)
+
+    async def create_connection(self: Any, *args: Any, **kwargs: Any) -> Any:
+        host = kwargs.get("host", args[1] if len(args) > 1 else None)
+        if host is not None or kwargs.get("sock") is None:
+            _require_loopback_host(host)
+        return await real_create_connection(self, *args, **kwargs)
+
+    return [
+        (loop_class, "sock_connect", sock_connect),
+        (loop_class, "create_connection", create_connection),
+    ]
+
+
 @pytest.fixture(autouse=True, scope="session")
 def loopback_only() -> Iterator[None]:
     """Refuse, for the whole run, any in-process connect to a non-loopback address.
 
     The bundled XML points at 192.168.174.1: a test that forgot a host override
-    fails here instead of sending traffic into a private network.
+    fails here instead of sending traffic into a private network. With uvloop
+    installed, its own connecting calls are guarded too.
     """
     socket.socket.connect = _guarded_connect  # type: ignore[method-assign]
     socket.socket.connect_ex = _guarded_connect_ex  # type: ignore[method-assign]
+    restore = [(cls, name, getattr(cls, name)) for cls, name, _ in _uvloop_guards()]
+    for cls, name, guarded in _uvloop_guards():
+        setattr(cls, name, guarded)
     try:
         yield
     finally:
         socket.socket.connect = _real_connect  # type: ignore[method-assign]
         socket.socket.connect_ex = _real_connect_ex  # type: ignore[method-assign]
+        for cls, name, real in restore:
+            setattr(cls, name, real)
 
 
 @pytest.fixture

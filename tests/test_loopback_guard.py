@@ -74,3 +74,25 @@ def test_an_async_session_without_host_override_fails_loudly(
             await session.close()
 
     asyncio.run(body())
+
+
+def test_uvloop_connects_are_guarded_too() -> None:
+    # uvloop connects in C, past socket.socket.connect: its calls are wrapped as well.
+    uvloop = pytest.importorskip("uvloop")
+
+    async def body() -> None:
+        loop = asyncio.get_running_loop()
+        with pytest.raises(NonLoopbackConnect), socket.socket() as sock:
+            sock.setblocking(False)
+            await loop.sock_connect(sock, ("192.0.2.1", 9))  # TEST-NET-1
+        with pytest.raises(NonLoopbackConnect):
+            await loop.create_connection(asyncio.Protocol, "192.0.2.1", 9)
+        with pytest.raises(NonLoopbackConnect):
+            await loop.create_connection(asyncio.Protocol, host="example.com", port=9)
+        with socket.create_server(("127.0.0.1", 0)) as server:
+            transport, _ = await loop.create_connection(
+                asyncio.Protocol, "127.0.0.1", server.getsockname()[1]
+            )
+            transport.close()
+
+    uvloop.run(body())
