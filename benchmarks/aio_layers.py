@@ -162,7 +162,7 @@ def main() -> int:
     # transport makes its own socket calls; only the floor uses the loop's sock_*).
     for module in (sync_transport, aio_transport):
         module.socket = StubbedSocketModule()  # type: ignore[assignment]
-        module.select = StubbedSelectModule()  # type: ignore[assignment]
+    sync_transport.select = StubbedSelectModule()  # type: ignore[assignment]
     loop = StubbedLoop()
     try:
         rows = loop.run_until_complete(async_rows())

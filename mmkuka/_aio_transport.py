@@ -32,7 +32,6 @@ import contextlib
 import errno
 import logging
 import os
-import select
 import socket
 import sys
 import time
@@ -43,7 +42,6 @@ import tenacity
 
 from mmkuka._errors import CommunicationError, ReplyTimeout
 from mmkuka._transport import (
-    _IN_PROGRESS,
     _NONBLOCK,
     _NONBLOCKING_STREAM,
     _READ_SIZE,
@@ -51,7 +49,9 @@ from mmkuka._transport import (
     Transport,
     _DeadlinePassed,
     _retryable,
+    connect_within,
     kept,
+    raise_connect_error,
     wire_log,
 )
 from mmkuka.protocol.codec import Reply, Request
@@ -85,15 +85,6 @@ def _selector_loop(loop: asyncio.AbstractEventLoop) -> _SelectorWaits | None:
     if isinstance(loop, asyncio.selector_events.BaseSelectorEventLoop):
         return cast(_SelectorWaits, loop)
     return None
-
-
-def _connect_ended(sock: socket.socket) -> int:
-    """The poll events of a connect in progress (0 while it goes on), looked at without
-    waiting: on loopback it has mostly ended, and waiting costs two turns of the loop."""
-    look = select.poll()
-    look.register(sock, select.POLLOUT)
-    ready = look.poll(0)
-    return ready[0][1] if ready else 0
 
 
 def _wake(future: asyncio.Future[None]) -> None:
@@ -361,19 +352,11 @@ class AsyncTransport:
                         sock.setblocking(False)
                     # loop.sock_connect() without its resolver pass and checks (a
                     # third of a routine's event-loop work; the address is a literal,
-                    # resolved once), and a look before waiting.
-                    error = sock.connect_ex(literal[1])
-                    if error in _IN_PROGRESS:
-                        ended = _connect_ended(sock)
-                        if not ended:
-                            await _ready(loop, sock, loop.add_writer, loop.remove_writer)
-                        # A clean POLLOUT is a made connection (as in the sync
-                        # transport); otherwise SO_ERROR has the errno.
-                        error = 0
-                        if ended != select.POLLOUT:
-                            error = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
-                    if error:
-                        raise OSError(error, os.strerror(error))
+                    # resolved once), and a look before waiting: on loopback the
+                    # connect has mostly ended, and waiting costs two turns of the loop.
+                    if not connect_within(sock, literal[1], 0):
+                        await _ready(loop, sock, loop.add_writer, loop.remove_writer)
+                        raise_connect_error(sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR))
                 except BaseException:
                     sock.close()
                     raise

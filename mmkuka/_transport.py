@@ -182,6 +182,40 @@ _IN_PROGRESS = frozenset({errno.EINPROGRESS, errno.EAGAIN, errno.EWOULDBLOCK})
 _POLL_TROUBLE = select.POLLERR | select.POLLHUP | select.POLLNVAL
 
 
+def connect_within(sock: socket.socket, address: Any, wait_ms: float) -> bool:
+    """Start connecting the non-blocking ``sock`` and wait up to ``wait_ms`` for it.
+
+    What ``sock.connect`` does with a timeout set, without the timeout's own system
+    calls; the asyncio transport calls it with 0 (a look before it waits on the loop).
+
+    Returns:
+        True once connected; False while the connect is still in progress.
+
+    Raises:
+        OSError: the OS's error for a failed connect (``ConnectionRefusedError`` ...).
+    """
+    error = sock.connect_ex(address)
+    if error in _IN_PROGRESS:
+        waiter = select.poll()
+        waiter.register(sock, _POLLOUT)
+        ready = waiter.poll(wait_ms)
+        if not ready:
+            return False
+        # A clean POLLOUT is a made connection; only an error bit needs SO_ERROR (the
+        # refusal's errno): one system call fewer per connect.
+        error = 0
+        if ready[0][1] & _POLL_TROUBLE:
+            error = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+    raise_connect_error(error)
+    return True
+
+
+def raise_connect_error(error: int) -> None:
+    """Raise the OS's error for a connect that ended with ``error`` (0: none)."""
+    if error:
+        raise OSError(error, os.strerror(error))
+
+
 class Link:
     """One open TCP connection and its :class:`~mmkuka.protocol.Connection`.
 
@@ -557,22 +591,8 @@ class Transport:
             try:
                 if not _NONBLOCK:
                     sock.setblocking(False)
-                # What sock.connect does with a timeout set, without the timeout's own
-                # system calls: raises the OS's error (ConnectionRefusedError ...).
-                error = sock.connect_ex(address)
-                if error in _IN_PROGRESS:
-                    waiter = select.poll()
-                    waiter.register(sock, _POLLOUT)
-                    ready = waiter.poll(remaining * 1000.0)
-                    if not ready:
-                        raise TimeoutError("timed out")
-                    # A clean POLLOUT is a made connection; only an error bit needs
-                    # SO_ERROR (the refusal's errno): one system call fewer per connect.
-                    error = 0
-                    if ready[0][1] & _POLL_TROUBLE:
-                        error = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
-                if error:
-                    raise OSError(error, os.strerror(error))
+                if not connect_within(sock, address, remaining * 1000.0):
+                    raise TimeoutError("timed out")
             except BaseException:
                 sock.close()
                 raise

@@ -57,16 +57,21 @@ class NonLoopbackConnect(AssertionError):
     """A test tried to open a connection to an address other than loopback."""
 
 
-def _require_loopback(sock: socket.socket, address: Any) -> None:
-    if sock.family not in (socket.AF_INET, socket.AF_INET6):
-        return
-    host = address[0]
+def _require_loopback_host(host: object) -> None:
+    """Refuse any host but a loopback address (or ``localhost``, for the calls that
+    resolve names themselves)."""
+    text = str(host).split("%", 1)[0]
     try:
-        loopback = ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
-    except ValueError:  # the resolver hands connect() addresses, never names
-        loopback = False
+        loopback = ipaddress.ip_address(text).is_loopback
+    except ValueError:
+        loopback = text == "localhost"
     if not loopback:
-        raise NonLoopbackConnect(f"a test tried to connect to {address!r}; loopback only")
+        raise NonLoopbackConnect(f"a test tried to connect to {host!r}; loopback only")
+
+
+def _require_loopback(sock: socket.socket, address: Any) -> None:
+    if sock.family in (socket.AF_INET, socket.AF_INET6):
+        _require_loopback_host(address[0])
 
 
 _real_connect = socket.socket.connect
@@ -122,17 +127,6 @@ def _guarded_connect_ex(self: socket.socket, address: Any) -> int:
     return _real_connect_ex(self, address)
 
 
-def _require_loopback_host(host: object) -> None:
-    """For the event-loop calls that take a host (a name or an address)."""
-    text = str(host).split("%", 1)[0]
-    try:
-        loopback = ipaddress.ip_address(text).is_loopback
-    except ValueError:
-        loopback = text == "localhost"
-    if not loopback:
-        raise NonLoopbackConnect(f"a test tried to connect to {host!r}; loopback only")
-
-
 def _uvloop_guards() -> list[tuple[Any, str, Any]]:
     """``(class, name, guarded)`` for uvloop's loop: its ``sock_connect`` and
     ``create_connection`` connect in C, past ``socket.socket.connect``. Empty when
@@ -146,8 +140,7 @@ def _uvloop_guards() -> list[tuple[Any, str, Any]]:
     real_create_connection = loop_class.create_connection
 
     async def sock_connect(self: Any, sock: socket.socket, address: Any) -> None:
-        if sock.family in (socket.AF_INET, socket.AF_INET6):
-            _require_loopback_host(address[0])
+        _require_loopback(sock, address)
         await real_sock_connect(self, sock, address)
 
     async def create_connection(self: Any, *args: Any, **kwargs: Any) -> Any:

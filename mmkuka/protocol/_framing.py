@@ -281,8 +281,6 @@ class LineBuffer:
     def has_record(self) -> bool:
         """True if a complete, non-empty record is held (KUKA's receive flag)."""
         buf, pos = self._buf, 0
-        if not buf:
-            return False  # the usual case once a reply was taken
         while pos < len(buf):
             found = self._find_from(pos)
             if found is None:
