@@ -97,6 +97,9 @@ _MEMO_SIZE = 4096  # distinct request lines (and replies) remembered; then forgo
 _STOP_ROUNDS = 100  # bounded shutdown: loop turns given to connections to close
 _UNSET: Final[Any] = object()  # not asked for yet
 _INFO = logging.INFO  # read per reply: a module global, not the logging module's
+# Protocol objects of ended connections kept for the next ones: a robot opens one
+# connection per command, so one is reused again and again; a burst needs a few.
+_FREE_LINKS: Final = 16
 _SERVER = Role.SERVER  # read per connection (an enum member costs more on Python 3.11)
 
 
@@ -179,6 +182,11 @@ class _MemoCodec(WireCodec):
         self._decoded: dict[bytes, Request] = {}
         self._encoded: dict[tuple[Any, ...], Reply] = {}
         self._success = {r: c.success for r, c in profile.commands.items()}
+
+    def recall(self, raw: bytes) -> Request | None:
+        known = self._decoded.get(raw)
+        # (a record decoded without its raw bytes is remembered by the record: not this)
+        return known if known is not None and known.raw else None
 
     def decode_request(self, record: bytes, raw: bytes = b"") -> Request:
         key = raw or record
@@ -352,19 +360,22 @@ class Emulator:
         self._links: set[_Link] = set()  # every connection not yet finished with
         self._connections = 0
         self._closing = False
-        # Open connections by idle deadline: a dict keeps insertion order, and a
-        # connection is moved to the end at each reply, so the first one is always
-        # the next to expire and one timer serves them all.
-        self._idle: dict[_Link, float] = {}
+        # Idle deadlines: each connection notes when it was last active (_Link.active,
+        # one store per reply); one timer, armed for the earliest deadline that may
+        # have come, sweeps the open connections (_expire) and re-arms for the next.
         self._idle_timer: asyncio.TimerHandle | None = None
         # The loop's clock (``loop.time()``): asyncio's is time.monotonic, read at once.
         self._clock: Callable[[], float] = time.monotonic
         # asyncio's transports keep the peer's address from their start, so it is asked
         # for when first needed (after the first reply); uvloop's ask the socket, which
-        # may be closed by then: asked for as the connection opens.
+        # may be closed by then: asked for as bytes arrive (_Link._ask_peer).
         self._peer_at_once = False
-        # The protocol for the next connection, made while the last reply travels.
+        # The protocol for the next connection, made ready while the last reply
+        # travelled, and those of ended connections, to be made as new for that.
+        # (Both off the path from a request to its reply: the connection's end and
+        # the next one's start come in the same loop turn as its request.)
         self._spare: _Link | None = None
+        self._ended_links: list[_Link] = []
         self._delays = dict(self.cell.delays)
         # No replay, no cell delay and (see _start) no log: a request is answered the
         # short way unless a fault is armed (_Link._answer).
@@ -578,13 +589,25 @@ class Emulator:
             await server.wait_closed()
 
     def _new_link(self) -> _Link:
-        """The protocol of a new connection: the one made while the last reply travelled
-        (a connection per KUKA command: nothing to make before this one's answer)."""
+        """The protocol of a new connection: the one made ready while the last reply
+        travelled (a connection per KUKA command: nothing to make before its answer)."""
         link = self._spare
         if link is None:
             return _Link(self)
         self._spare = None
         return link
+
+    def _make_spare(self) -> None:
+        """Ready the next connection's protocol (called once a reply is written): the
+        object of a connection that ended, made as new, or a new one."""
+        ended = self._ended_links
+        if ended:
+            link = ended.pop()
+            link.conn.reset()
+            link._reset()
+            self._spare = link
+        else:
+            self._spare = _Link(self)
 
     # -- inspection -------------------------------------------------------------------
 
@@ -889,32 +912,34 @@ class Emulator:
     # -- idle deadlines ---------------------------------------------------------------
 
     def _watch(self, link: _Link) -> None:
-        """(Re)start ``link``'s idle deadline: it moves to the end of the queue (inline
-        in _Link.connection_made and _Link._work, which run per request)."""
-        idle = self._idle
-        idle.pop(link, None)
-        idle[link] = self._clock() + self.idle_timeout
+        """(Re)start ``link``'s idle deadline (inline in _Link.connection_made and
+        _Link._work, which run per request)."""
+        link.active = active = self._clock()
         if self._idle_timer is None:
-            self._arm_idle()
+            self._arm_idle(active)
 
-    def _arm_idle(self) -> None:
-        idle = self._idle
+    def _arm_idle(self, active: float) -> None:
+        """Arm the one idle timer for the deadline of a connection active at ``active``."""
         assert self._loop is not None
-        self._idle_timer = self._loop.call_at(idle[next(iter(idle))], self._expire)
+        self._idle_timer = self._loop.call_at(active + self.idle_timeout, self._expire)
 
     def _expire(self) -> None:
-        loop = self._loop
-        assert loop is not None
+        """Close the connections whose deadline passed; re-arm for the earliest other."""
         now = self._clock()
-        idle = self._idle
-        due = []
-        while idle:
-            link = next(iter(idle))
-            if idle[link] > now:
-                break
-            del idle[link]
-            due.append(link)
-        self._idle_timer = loop.call_at(idle[next(iter(idle))], self._expire) if idle else None
+        timeout = self.idle_timeout
+        due: list[_Link] = []
+        earliest: float | None = None
+        for link in self._links:
+            if link._closing or link._lost:  # going away: no deadline
+                continue
+            active = link.active
+            if active + timeout <= now:
+                due.append(link)
+            elif earliest is None or active < earliest:
+                earliest = active
+        self._idle_timer = None
+        if earliest is not None:
+            self._arm_idle(earliest)
         for link in due:
             link.idle()
 
@@ -934,7 +959,7 @@ class _Link(asyncio.Protocol):
     __slots__ = (
         "_backlog", "_closing", "_counted", "_emu", "_eof", "_finished", "_lost", "_next",
         "_note", "_out", "_peer", "_peername", "_read_paused", "_wait", "_write_paused",
-        "conn", "gone", "id", "transport", "unrecorded",
+        "active", "conn", "gone", "id", "transport", "unrecorded",
     )  # fmt: skip
 
     def __init__(self, emulator: Emulator) -> None:
@@ -943,8 +968,13 @@ class _Link(asyncio.Protocol):
         # Exchanges answered whose replies wait in _out: (raw, reply, routine, status,
         # received_at), recorded as the reply is written (see _flush).
         self.unrecorded: list[tuple[bytes, bytes, str | None, int | None, float]] = []
+        self._reset()
+
+    def _reset(self) -> None:
+        """The state of a new connection (this object made, or reused: Emulator._make_spare)."""
         self.transport: asyncio.Transport | None = None
         self.id = 0
+        self.active = 0.0  # the loop's clock at its opening and at each reply (idle deadline)
         self._peername: Any = _UNSET  # as the transport gives it, asked for when first needed
         self._peer: str | None = None  # its text, made when needed
         self.gone = False  # a reply could not be delivered: the rest are not sent
@@ -972,6 +1002,15 @@ class _Link(asyncio.Protocol):
             self._peername = peername
         return peername
 
+    def _ask_peer(self) -> None:
+        """On uvloop, ask for the peer's address now, while the socket is open: bytes
+        were received, and an exchange may now be recorded after the client left.
+
+        (Not as the connection opens: a reply goes out first, the address after it.)
+        """
+        if self._peername is _UNSET and self._emu._peer_at_once:
+            self.peername  # noqa: B018 - asked for and kept
+
     @property
     def peer(self) -> str:
         """The client, ``host:port``."""
@@ -986,8 +1025,6 @@ class _Link(asyncio.Protocol):
         self.transport = transport  # type: ignore[assignment]
         emu = self._emu
         self.id = next(emu._conn_ids)
-        if emu._peer_at_once:
-            self._peername = transport.get_extra_info("peername")
         emu._links.add(self)
         if emu._tracer is not None:
             emu._log("event", self.id, self.peer, "open")
@@ -1006,10 +1043,9 @@ class _Link(asyncio.Protocol):
             return
         emu._connections += 1
         self._counted = True
-        idle = emu._idle  # emu._watch(self), inline (a new link is in no queue yet)
-        idle[self] = emu._clock() + emu.idle_timeout
+        self.active = active = emu._clock()  # emu._watch(self), inline
         if emu._idle_timer is None:
-            emu._arm_idle()
+            emu._arm_idle(active)
 
     def data_received(self, data: bytes) -> None:
         if self._closing:
@@ -1018,11 +1054,25 @@ class _Link(asyncio.Protocol):
             self._backlog += data
             return
         conn = self.conn
+        event: Any
         try:
-            if len(data) + conn.pending <= self._emu.buffer_limit:
-                conn.receive_data(data)  # the usual case: it all fits
-            else:
+            if len(data) + conn.pending > self._emu.buffer_limit:
+                self._ask_peer()
                 self._feed(data)
+            elif self._wait is None and self._next is None and not self._write_paused:
+                # The usual case: it all fits and it is answered now; the first request
+                # is framed in ``data`` itself (Connection.receive).
+                try:
+                    event = conn.receive(data)
+                except RequestError as exc:  # answered <echo>,8002; the connection goes on
+                    event = exc
+                self._work(event)
+                if self._peername is _UNSET:  # (a lone request's reply asks for it)
+                    self._ask_peer()
+                return
+            else:
+                self._ask_peer()
+                conn.receive_data(data)  # answered once the reply delayed is out
         except RemoteProtocolError as exc:
             self._overflow(exc)
             return
@@ -1036,19 +1086,27 @@ class _Link(asyncio.Protocol):
         if not self._closing and self._wait is None and self._next is None:
             if self._backlog or self.conn.pending:
                 self._work()  # what is held first
-            else:
-                self._ended_by_client()  # nothing held (the usual case)
+            elif self.gone or self._out or self.unrecorded or self._emu._tracer is not None:
+                self._ended_by_client()
+            else:  # every request answered, nothing to log (the usual end)
+                # _ended_by_client, in short: the transport closes itself (False below).
+                self._closing = True
+                if self._note is None:
+                    self._note = "client closed"
         # Keep the transport while replies to what was received may still go out; once
         # this side closed, False lets the transport finish closing (no second step).
         return not self._closing
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._lost = self._eof = True
-        self._emu._idle.pop(self, None)
         if self._note is None:  # not ended by this side: the client went away
             self._note = f"reset by the client: {exc}" if exc is not None else "client gone"
         if self._closing:
             self._finish()
+            ended = self._emu._ended_links
+            # Kept for a next connection (a few: a burst), unless something of it runs on.
+            if self._wait is None and not self.unrecorded and len(ended) < _FREE_LINKS:
+                ended.append(self)
             return
         # Every complete request received is still executed (without replies).
         self.gone = True
@@ -1066,30 +1124,36 @@ class _Link(asyncio.Protocol):
 
     # -- the work -------------------------------------------------------------------
 
-    def _work(self) -> None:
-        """Answer the requests held, at most one slice; then yield or wait for more."""
+    def _work(self, first: Any = None) -> None:
+        """Answer the requests held, at most one slice; then yield or wait for more.
+
+        ``first``: the event :meth:`Connection.receive` just gave (data_received).
+        """
         self._next = None
         conn = self.conn
         answered = 0
         while not self._closing and self._wait is None:
-            if self._write_paused and not self.gone:
-                break  # resume_writing() goes on
-            if answered == SLICE_RECORDS:
-                self._later()  # the rest in the next loop turn
-                break
-            event: Any
-            try:
-                event = conn.next_event()
-            except RequestError as exc:  # answered <echo>,8002; the connection goes on
-                event = exc
-            except RemoteProtocolError as exc:
-                if not self._eof:  # a tail held over the limit
-                    self._overflow(exc)
+            event: Any = first
+            if event is not None:
+                first = None
+            else:
+                if self._write_paused and not self.gone:
+                    break  # resume_writing() goes on
+                if answered == SLICE_RECORDS:
+                    self._later()  # the rest in the next loop turn
                     break
-                # The client closed in the middle of a record: it is not executed.
-                self._emu._log("undecoded", self.id, self.peer, "request", exc)
-                self._ended_by_client()
-                break
+                try:
+                    event = conn.next_event()
+                except RequestError as exc:  # answered <echo>,8002; the connection goes on
+                    event = exc
+                except RemoteProtocolError as exc:
+                    if not self._eof:  # a tail held over the limit
+                        self._overflow(exc)
+                        break
+                    # The client closed in the middle of a record: it is not executed.
+                    self._emu._log("undecoded", self.id, self.peer, "request", exc)
+                    self._ended_by_client()
+                    break
             if event is NEED_DATA:
                 if self._backlog:
                     data, self._backlog = self._backlog, b""
@@ -1128,13 +1192,11 @@ class _Link(asyncio.Protocol):
         if answered and not self._lost:
             # emu._watch(self), inline (once per slice: every request of a connection
             # per command, or of a persistent one, passes here)
-            idle = emu._idle
-            idle.pop(self, None)
-            idle[self] = emu._clock() + emu.idle_timeout
+            self.active = active = emu._clock()
             if emu._idle_timer is None:
-                emu._arm_idle()
+                emu._arm_idle(active)
         if emu._spare is None:  # the next connection's protocol, made while this travels
-            emu._spare = _Link(emu)
+            emu._make_spare()
 
     def _feed(self, data: bytes) -> None:
         """Give the connection what fits under the buffer limit; hold the rest unread."""
@@ -1155,9 +1217,36 @@ class _Link(asyncio.Protocol):
         if emu._plain and isinstance(event, Request) and not (emu.faults.armed or self.gone):
             # The usual case, in short: no log, replay, delay or fault; the client there.
             answered, data = emu._reply_to(self.conn, event, None)
-            # Recorded as the reply is written (_flush), not before: the reply first.
-            self.unrecorded.append((event.raw, data, event.routine, answered.status, received_at))
-            self._out += data
+            if self._out or self.unrecorded or self.conn.pending:  # more in this slice
+                # Recorded as the reply is written (_flush), not before: the reply first.
+                self.unrecorded.append(
+                    (event.raw, data, event.routine, answered.status, received_at)
+                )
+                self._out += data
+                return
+            # A lone request (the usual case of all): written and recorded at once, as
+            # _flush does for one exchange, without the queue.
+            transport = self.transport
+            assert transport is not None
+            lock = emu._exchanges_lock
+            lock.acquire()  # (not `with`, as in _flush)
+            try:
+                written = not transport.is_closing()
+                if written:  # self._write(data), inline: the client is there
+                    transport.write(data)
+                else:
+                    self._write(data)  # the client is gone: noted and logged there
+                peername = self._peername
+                if peername is _UNSET:
+                    peername = self.peername
+                exchange = (self.id, peername, event.raw, data if written else None,
+                            event.routine, answered.status, None, received_at,
+                            time.time() if written else None)  # fmt: skip
+                emu._exchanges.append(exchange)
+            finally:
+                lock.release()
+            if emu.listeners or log.isEnabledFor(_INFO):
+                emu._recorded(self, (exchange,))
             return
         routine: str | None
         raw = event.raw

@@ -296,6 +296,11 @@ class LineBuffer:
         self._scan = 0
         self._lead = b""
 
+    def reset(self) -> None:
+        """Drop everything held and forget the end of stream: as new."""
+        self.clear()
+        self._eof = False
+
     def held(self) -> bytes:
         """A copy of everything held (blank records before it included)."""
         return self._lead + bytes(self._buf)

@@ -317,6 +317,13 @@ class WireCodec:
 
     # -- server side --------------------------------------------------------------
 
+    def recall(self, raw: bytes) -> Request | None:
+        """The request that ``raw``, one whole record's bytes as received, decoded to
+        before, if this codec remembers its requests; None if not (the base codec
+        remembers none). A server connection then skips framing and decoding a line
+        it has seen (a robot sends the same few lines every cycle)."""
+        return None
+
     def decode_request(self, record: bytes, raw: bytes = b"") -> Request:
         """Decode one request record for the server.
 

@@ -133,6 +133,29 @@ def test_request_over_the_buffer_limit_closes_that_connection_only() -> None:
         assert one(emulator.port, b"9" * 990 + b"\r\n") == b"0,8002\r\n"
 
 
+def test_each_connection_starts_clean_after_others_ended(emu: Emulator) -> None:
+    """Connections one after another (a robot's connection per command) start with
+    nothing of the one before: no held bytes, their own id and peer, their own end."""
+    ports = []
+    for _ in range(3):
+        with socket.create_connection((HOST, emu.port), timeout=5) as sock:
+            ports.append(sock.getsockname()[1])
+            sock.sendall(b"800,1,1\r\n802,")  # a reply, then a record cut by the close
+            assert sock.recv(100) == b"800,8105\r\n"
+        assert wait_for(lambda: emu.connections == 0)
+        with socket.create_connection((HOST, emu.port), timeout=5) as sock:
+            ports.append(sock.getsockname()[1])
+            sock.sendall(b"800,1,1\r\n")  # not "802,800,1,1": the cut record is gone
+            assert sock.recv(100) == b"800,8105\r\n"
+            sock.shutdown(socket.SHUT_WR)
+            assert sock.recv(100) == b""  # closed after the client's end, as a new one
+        assert wait_for(lambda: emu.connections == 0)
+    exchanges = emu.exchanges
+    assert [x.request for x in exchanges] == [b"800,1,1"] * 6
+    assert [x.conn for x in exchanges] == sorted({x.conn for x in exchanges})  # one each
+    assert [x.peer for x in exchanges] == [f"{HOST}:{port}" for port in ports]
+
+
 def test_default_buffer_limit_is_64_kib(emu: Emulator) -> None:
     with socket.create_connection((HOST, emu.port), timeout=5) as sock:
         sock.sendall(b"1" * 70_000)

@@ -7,6 +7,7 @@ import pytest
 
 from mmkuka import InvalidArgument, LocalProtocolError, RemoteProtocolError, RequestError
 from mmkuka.protocol import (
+    DEFAULT_PROFILE,
     NEED_DATA,
     Connection,
     ConnectionClosed,
@@ -14,6 +15,7 @@ from mmkuka.protocol import (
     Reply,
     Request,
     Role,
+    WireCodec,
     default_codec,
     profile_from_mapping,
 )
@@ -339,6 +341,102 @@ def test_receive_is_receive_data_then_next_event(stream: bytes) -> None:
             assert seen[0] == seen[1], (cut, close)
 
 
+REQUESTS = [  # each with what it gives as one chunk, the peer then closing
+    (b"802,1,2\r\n", ["request", "closed"]),
+    (b"\x00\x00802,1,2\x00\r\n", ["request", "closed"]),
+    (b"\r\n802,1,2\r\n", ["request", "closed"]),  # a blank record first
+    (b"802,1,2\r\n803,1\r\n", ["request", "request", "closed"]),  # pipelined
+    (b"802,1,2\r", ["request", "closed"]),  # CR alone ends it
+    (b"802,1\r\n803,1\r\n", ["RequestError", "request", "closed"]),  # too few arguments
+    (b"999,1\r\n", ["RequestError", "closed"]),  # an unknown command
+    (b"802,1\xff,2\r\n", ["RequestError", "closed"]),  # not ASCII
+    (b"802," + b"1" * 40 + b"\r\n", ["RemoteProtocolError"]),  # over the limit
+    (b"802,1,2", ["RemoteProtocolError"]),  # unfinished, then closed
+]
+
+
+def _server_outcome(step: object) -> object:
+    if isinstance(step, Request):
+        return ("request", step.routine, dict(step.args), step.raw)
+    if isinstance(step, ConnectionClosed):
+        return ("closed",)
+    return _outcome(step)
+
+
+def _serve(conn: Connection, chunks: list[bytes], combined: bool) -> list[object]:
+    """As _drive, for the server role: a refused request does not end the stream."""
+    out: list[object] = []
+
+    def step(first: bool, chunk: bytes) -> object:
+        try:
+            return conn.receive(chunk) if first else conn.next_event()
+        except RequestError as exc:
+            return _server_outcome(exc)
+
+    try:
+        for chunk in chunks:
+            if not combined:
+                conn.receive_data(chunk)
+            for turn in range(10):  # bounded: a stream here holds at most two records
+                event = step(combined and turn == 0, chunk)
+                if event is NEED_DATA:
+                    break
+                out.append(_server_outcome(event))
+                if isinstance(event, ConnectionClosed):
+                    break
+                if isinstance(event, Request):  # noted as asked, answered once
+                    out.append(("outstanding", conn.outstanding))
+                    conn.send(Reply(event.routine, 0, 8101, {}, True, b"x\r\n"))
+    except RemoteProtocolError as exc:
+        out.append(_outcome(exc))
+    return [*out, ("state", conn.pending, conn.has_record(), conn.closed, conn.outstanding)]
+
+
+class _Remembering(WireCodec):
+    """A codec that remembers the requests it decoded (as a server that sees the same
+    lines again may): receive() then takes a line seen before from it."""
+
+    def __init__(self) -> None:
+        super().__init__(DEFAULT_PROFILE)
+        self.decoded: dict[bytes, Request] = {}
+        self.recalled = 0
+
+    def recall(self, raw: bytes) -> Request | None:
+        known = self.decoded.get(raw)
+        self.recalled += known is not None
+        return known
+
+    def decode_request(self, record: bytes, raw: bytes = b"") -> Request:
+        request = super().decode_request(record, raw)
+        if raw:
+            self.decoded[raw] = request
+        return request
+
+
+@pytest.mark.parametrize(("stream", "kinds"), REQUESTS, ids=range(len(REQUESTS)))
+def test_server_receive_is_receive_data_then_next_event(stream: bytes, kinds: list[str]) -> None:
+    """The same, on the server side: requests, refusals and pipelined records; and with
+    a codec that remembers, after every line of the stream was seen once."""
+    whole = _serve(Connection(Role.SERVER, limit=32), [stream, b""], combined=True)
+    assert [x[0] for x in whole[:-1] if x[0] != "outstanding"] == kinds  # type: ignore[index]
+    remembering = _Remembering()  # every line of every stream seen once
+    for seen_before, _ in REQUESTS:
+        _serve(Connection(Role.SERVER, remembering, limit=32), [seen_before], combined=False)
+    for codec in (DEFAULT_PROFILE, remembering):
+        for cut in range(len(stream) + 1):
+            for close in (False, True):
+                chunks = [part for part in (stream[:cut], stream[cut:]) if part]
+                if close:
+                    chunks.append(b"")
+                seen = [
+                    _serve(Connection(Role.SERVER, codec, limit=32), chunks, c)
+                    for c in (True, False)
+                ]
+                assert seen[0] == seen[1], (codec, cut, close)
+    # A chunk that is a whole line seen before is recalled, not framed again.
+    assert (remembering.recalled > 0) == ("request" in kinds)
+
+
 def test_receive_on_the_server_side_and_before_any_request() -> None:
     """receive() also serves the other cases (the two-step path, one call)."""
     server = Connection(Role.SERVER)
@@ -349,3 +447,27 @@ def test_receive_on_the_server_side_and_before_any_request() -> None:
         robot.receive(b"803,8102,0,5,5,5\r\n")  # unasked: it cannot be a reply
     with pytest.raises(LocalProtocolError, match="closed or failed"):
         robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+
+
+def test_reset_connection_behaves_as_a_new_one() -> None:
+    """reset() after any end (closed mid-record, failed, answered) gives the behaviour of
+    a new object, both roles: the same events for the same streams."""
+    used_server = Connection(Role.SERVER, limit=32)
+    used_robot = Connection(Role.ROBOT, limit=32)
+    for (stream, _), received in zip(REQUESTS, RECEIVED, strict=True):
+        # Leave each in a messy state: bytes held, mid-record close, a failure.
+        _serve(used_server, [b"802,1,2\r\n803,", stream[:5], b""], combined=True)
+        used_robot.send(used_robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+        _drive(used_robot, [received[:7]], combined=False)
+        used_server.reset()
+        used_robot.reset()
+        chunks = [stream[:4], stream[4:], b""]
+        assert _serve(used_server, chunks, True) == _serve(
+            Connection(Role.SERVER, limit=32), chunks, True
+        )
+        fresh = Connection(Role.ROBOT, limit=32)
+        for robot in (used_robot, fresh):
+            robot.send(robot.request("MSR_End_Measure", {"Robot_ID": 1}))
+        assert _drive(used_robot, [received, b""], True) == _drive(fresh, [received, b""], True)
+        used_server.reset()
+        used_robot.reset()
