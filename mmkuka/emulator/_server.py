@@ -794,23 +794,26 @@ class Emulator:
             self._recorded(link, made)
         self._recorded(link, (exchange,))
 
-    def _record(self, link: _Link, replied_at: float) -> Sequence[tuple[Any, ...]]:
+    def _record(self, link: _Link, replied_at: float | None) -> Sequence[tuple[Any, ...]]:
         """Append the exchanges of ``link`` that wait for their replies to be written
-        (``_exchanges_lock`` held); returns them."""
+        (``_exchanges_lock`` held); returns them. ``replied_at`` None: the replies were
+        not sent (the client gone), recorded as no reply."""
         unrecorded = link.unrecorded
         peername = link._peername
         if peername is _UNSET:  # asked for once (the property), then read as it is
             peername = link.peername
+        sent = replied_at is not None
         if len(unrecorded) == 1:  # the usual case
             raw, reply, routine, status, received_at = unrecorded.pop()
-            exchange = (link.id, peername, raw, reply, routine, status, None, received_at,
-                        replied_at)  # fmt: skip
+            exchange = (link.id, peername, raw, reply if sent else None, routine, status, None,
+                        received_at, replied_at)  # fmt: skip
             self._exchanges.append(exchange)
             return (exchange,)
         made = [
-            (link.id, peername, raw, reply, routine, status, None, received_at, replied_at)
+            (link.id, peername, raw, reply if sent else None, routine, status, None,
+             received_at, replied_at)
             for raw, reply, routine, status, received_at in unrecorded
-        ]
+        ]  # fmt: skip
         unrecorded.clear()
         self._exchanges.extend(made)
         return made
@@ -1387,10 +1390,11 @@ class _Link(asyncio.Protocol):
         lock = emu._exchanges_lock
         lock.acquire()  # not `with`: half the cost on Python 3.11, and this runs per reply
         try:
+            written = False  # (replies dropped, the client gone: recorded as not sent)
             if self._out:
                 data, self._out = self._out, b""
-                self._write(data)
-            made = emu._record(self, time.time())
+                written = self._write(data)
+            made = emu._record(self, time.time() if written else None)
         finally:
             lock.release()
         if emu.listeners or log.isEnabledFor(_INFO):

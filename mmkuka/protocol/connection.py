@@ -287,42 +287,43 @@ class Connection:
             RemoteProtocolError: as those two.
             RequestError: as :meth:`next_event`.
         """
-        if data and not self.closed:
-            if self._drives and self._asked and not self._early:
-                # The reply to the request outstanding: framed without a copy in the
-                # usual case (see LineBuffer.take_record).
-                try:
-                    found = self._buffer.take_record(data)
-                except RemoteProtocolError:
-                    self._failed = True
-                    raise
-                if found is None:
-                    return NEED_DATA
+        if data and self._drives and self._asked and not self._early:
+            # The reply to the request outstanding: framed without a copy in the usual
+            # case (see LineBuffer.take_record).
+            try:
+                found = self._buffer.take_record(data)
+            except RemoteProtocolError:
+                self._failed = True
+                raise
+            if found is not None:
                 return self._reply(found[0], found[1], self._asked.popleft())
-            if self.role is _SERVER:
-                # A request (the first of those received, when they are pipelined).
-                buffer = self._buffer
-                # (its state read directly: this runs for every request)
-                if (
-                    not (buffer._buf or buffer._lead)
-                    and len(data) <= buffer._limit
-                    and type(data) is bytes  # (hashable: a bytearray is not)
-                ):
-                    # Nothing held: a line decoded before is that request again.
-                    request = self.codec.recall(data)
-                    if request is not None:
-                        self._asked.append(request.routine)
-                        return request
-                try:
-                    found = buffer.take_record(data)
-                except RemoteProtocolError:
-                    self._failed = True
-                    raise
-                if found is None:
-                    return NEED_DATA
-                request = self.codec.decode_request(found[1], found[0])  # RequestError
-                self._asked.append(request.routine)
-                return request
+            if not self.closed:
+                return NEED_DATA
+            return self.next_event()
+        if data and self.role is _SERVER and not self.closed:
+            # A request (the first of those received, when they are pipelined).
+            buffer = self._buffer
+            # (its state read directly: this runs for every request)
+            if (
+                not (buffer._buf or buffer._lead)
+                and len(data) <= buffer._limit
+                and type(data) is bytes  # (hashable: a bytearray is not)
+            ):
+                # Nothing held: a line decoded before is that request again.
+                request = self.codec.recall(data)
+                if request is not None:
+                    self._asked.append(request.routine)
+                    return request
+            try:
+                found = buffer.take_record(data)
+            except RemoteProtocolError:
+                self._failed = True
+                raise
+            if found is None:
+                return NEED_DATA
+            request = self.codec.decode_request(found[1], found[0])  # RequestError
+            self._asked.append(request.routine)
+            return request
         self.receive_data(data)
         return self.next_event()
 
