@@ -127,6 +127,11 @@ def _guarded_connect_ex(self: socket.socket, address: Any) -> int:
     return _real_connect_ex(self, address)
 
 
+# uvloop's own connecting calls, as they were before the guard wrapped them (filled by
+# _uvloop_guards; a test can stub them, so that a broken guard still sends nothing).
+_uvloop_real: dict[str, Any] = {}
+
+
 def _uvloop_guards() -> list[tuple[Any, str, Any]]:
     """``(class, name, guarded)`` for uvloop's loop: its ``sock_connect`` and
     ``create_connection`` connect in C, past ``socket.socket.connect``. Empty when
@@ -136,18 +141,18 @@ def _uvloop_guards() -> list[tuple[Any, str, Any]]:
     except ImportError:
         return []
     loop_class = uvloop.Loop
-    real_sock_connect = loop_class.sock_connect
-    real_create_connection = loop_class.create_connection
+    _uvloop_real["sock_connect"] = loop_class.sock_connect
+    _uvloop_real["create_connection"] = loop_class.create_connection
 
     async def sock_connect(self: Any, sock: socket.socket, address: Any) -> None:
         _require_loopback(sock, address)
-        await real_sock_connect(self, sock, address)
+        await _uvloop_real["sock_connect"](self, sock, address)
 
     async def create_connection(self: Any, *args: Any, **kwargs: Any) -> Any:
         host = kwargs.get("host", args[1] if len(args) > 1 else None)
         if host is not None or kwargs.get("sock") is None:
             _require_loopback_host(host)
-        return await real_create_connection(self, *args, **kwargs)
+        return await _uvloop_real["create_connection"](self, *args, **kwargs)
 
     return [
         (loop_class, "sock_connect", sock_connect),
@@ -165,16 +170,16 @@ def loopback_only() -> Iterator[None]:
     """
     socket.socket.connect = _guarded_connect  # type: ignore[method-assign]
     socket.socket.connect_ex = _guarded_connect_ex  # type: ignore[method-assign]
-    restore = [(cls, name, getattr(cls, name)) for cls, name, _ in _uvloop_guards()]
-    for cls, name, guarded in _uvloop_guards():
+    guards = _uvloop_guards()
+    for cls, name, guarded in guards:
         setattr(cls, name, guarded)
     try:
         yield
     finally:
         socket.socket.connect = _real_connect  # type: ignore[method-assign]
         socket.socket.connect_ex = _real_connect_ex  # type: ignore[method-assign]
-        for cls, name, real in restore:
-            setattr(cls, name, real)
+        for cls, name, _ in guards:
+            setattr(cls, name, _uvloop_real[name])
 
 
 @pytest.fixture

@@ -28,7 +28,12 @@ def test_guard_refuses_the_bundled_address_before_any_packet(
 
 def test_subprocesses_get_the_same_guard() -> None:
     # Every `python -m mmkuka ...` a test starts inherits PYTHONPATH, hence the guard.
-    code = "import socket; socket.socket().connect(('192.0.2.1', 9))"  # TEST-NET-1
+    # The subprocess's real connect is stubbed first: should its guard ever let the
+    # address through, it exits 3 there instead of sending a packet.
+    code = (
+        "import os, socket, sitecustomize; sitecustomize._connect = lambda *a: os._exit(3); "
+        "socket.socket().connect(('192.0.2.1', 9))"  # TEST-NET-1
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=30, env=dict(os.environ))  # fmt: skip
     assert done.returncode == 1
@@ -76,12 +81,18 @@ def test_an_async_session_without_host_override_fails_loudly(
     asyncio.run(body())
 
 
-def test_uvloop_connects_are_guarded_too() -> None:
+def test_uvloop_connects_are_guarded_too(monkeypatch: pytest.MonkeyPatch) -> None:
     # uvloop connects in C, past socket.socket.connect: its calls are wrapped as well.
     uvloop = pytest.importorskip("uvloop")
+    real = dict(conftest._uvloop_real)
+
+    async def refused(*args: object, **kwargs: object) -> None:
+        pytest.fail("guard let it pass")  # (a stub: a broken guard sends nothing)
 
     async def body() -> None:
         loop = asyncio.get_running_loop()
+        for name in real:
+            monkeypatch.setitem(conftest._uvloop_real, name, refused)
         with pytest.raises(NonLoopbackConnect), socket.socket() as sock:
             sock.setblocking(False)
             await loop.sock_connect(sock, ("192.0.2.1", 9))  # TEST-NET-1
@@ -89,6 +100,7 @@ def test_uvloop_connects_are_guarded_too() -> None:
             await loop.create_connection(asyncio.Protocol, "192.0.2.1", 9)
         with pytest.raises(NonLoopbackConnect):
             await loop.create_connection(asyncio.Protocol, host="example.com", port=9)
+        conftest._uvloop_real.update(real)  # loopback: the real call
         with socket.create_server(("127.0.0.1", 0)) as server:
             transport, _ = await loop.create_connection(
                 asyncio.Protocol, "127.0.0.1", server.getsockname()[1]
