@@ -99,7 +99,7 @@ _UNSET: Final[Any] = object()  # not asked for yet
 _INFO = logging.INFO  # read per reply: a module global, not the logging module's
 # Protocol objects of ended connections kept for the next ones: a robot opens one
 # connection per command, so one is reused again and again; a burst needs a few.
-_FREE_LINKS: Final = 16
+_ENDED_LINKS_KEPT: Final = 16
 _SERVER = Role.SERVER  # read per connection (an enum member costs more on Python 3.11)
 
 
@@ -603,8 +603,7 @@ class Emulator:
         ended = self._ended_links
         if ended:
             link = ended.pop()
-            link.conn.reset()
-            link._reset()
+            link.renew()
             self._spare = link
         else:
             self._spare = _Link(self)
@@ -973,8 +972,13 @@ class _Link(asyncio.Protocol):
         self.unrecorded: list[tuple[bytes, bytes, str | None, int | None, float]] = []
         self._reset()
 
+    def renew(self) -> None:
+        """Make this object, whose connection ended, serve a new one (Emulator._make_spare)."""
+        self.conn.reset()
+        self._reset()
+
     def _reset(self) -> None:
-        """The state of a new connection (this object made, or reused: Emulator._make_spare)."""
+        """The state of a new connection (this object made, or renewed)."""
         self.transport: asyncio.Transport | None = None
         self.id = 0
         self.active = 0.0  # the loop's clock at its opening and at each reply (idle deadline)
@@ -1108,7 +1112,7 @@ class _Link(asyncio.Protocol):
             self._finish()
             ended = self._emu._ended_links
             # Kept for a next connection (a few: a burst), unless something of it runs on.
-            if self._wait is None and not self.unrecorded and len(ended) < _FREE_LINKS:
+            if self._wait is None and not self.unrecorded and len(ended) < _ENDED_LINKS_KEPT:
                 ended.append(self)
             return
         # Every complete request received is still executed (without replies).
@@ -1220,15 +1224,14 @@ class _Link(asyncio.Protocol):
         if emu._plain and isinstance(event, Request) and not (emu.faults.armed or self.gone):
             # The usual case, in short: no log, replay, delay or fault; the client there.
             answered, data = emu._reply_to(self.conn, event, None)
-            if self._out or self.unrecorded or self.conn.pending:  # more in this slice
-                # Recorded as the reply is written (_flush), not before: the reply first.
-                self.unrecorded.append(
-                    (event.raw, data, event.routine, answered.status, received_at)
-                )
+            unrecorded = self.unrecorded
+            # Recorded as the reply is written (_flush), not before: the reply first.
+            unrecorded.append((event.raw, data, event.routine, answered.status, received_at))
+            if self._out or len(unrecorded) > 1 or self.conn.pending:  # more in this slice
                 self._out += data
                 return
-            # A lone request (the usual case of all): written and recorded at once, as
-            # _flush does for one exchange, without the queue.
+            # A lone request (the usual case of all): _flush, with the write inline
+            # (what the client waits for).
             transport = self.transport
             assert transport is not None
             lock = emu._exchanges_lock
@@ -1239,17 +1242,11 @@ class _Link(asyncio.Protocol):
                     transport.write(data)
                 else:
                     self._write(data)  # the client is gone: noted and logged there
-                peername = self._peername
-                if peername is _UNSET:
-                    peername = self.peername
-                exchange = (self.id, peername, event.raw, data if written else None,
-                            event.routine, answered.status, None, received_at,
-                            time.time() if written else None)  # fmt: skip
-                emu._exchanges.append(exchange)
+                made = emu._record(self, time.time() if written else None)
             finally:
                 lock.release()
             if emu.listeners or log.isEnabledFor(_INFO):
-                emu._recorded(self, (exchange,))
+                emu._recorded(self, made)
             return
         routine: str | None
         raw = event.raw

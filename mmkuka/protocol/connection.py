@@ -123,7 +123,8 @@ class Connection:
     """
 
     __slots__ = (
-        "_asked", "_buffer", "_drives", "_early", "_failed", "_relay", "closed", "codec", "role",
+        "_asked", "_buffer", "_drives", "_early", "_failed", "_relay", "_serves", "closed",
+        "codec", "role",
     )  # fmt: skip
 
     def __init__(
@@ -148,6 +149,7 @@ class Connection:
         self._asked: collections.deque[str | None] = collections.deque()
         self._relay = relay
         self._drives = role is _ROBOT and not relay  # a robot that sends its requests
+        self._serves = role is _SERVER  # (asked per request received: decided once)
         self.closed = False
         self._failed = False
         self._early = False  # robot: bytes arrived while no request was outstanding
@@ -300,7 +302,7 @@ class Connection:
             if not self.closed:
                 return NEED_DATA
             return self.next_event()
-        if data and self.role is _SERVER and not self.closed:
+        if data and self._serves and not self.closed:
             # A request (the first of those received, when they are pipelined).
             buffer = self._buffer
             # (its state read directly: this runs for every request)
